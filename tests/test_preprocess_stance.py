@@ -12,11 +12,16 @@ from gnssmocap.errors import InputError
 from gnssmocap.estimator.stance import (
     StanceConfig,
     clean_runs,
+    clipped_window_deviation,
     detect_stance,
     detect_stance_samples,
+    gyro_frame_specific_force,
+    rest_gravity_mps2,
     samples_to_instants,
     shoe_statistic,
+    stance_agreement,
 )
+from gnssmocap.models.rotations import quat_exp, quat_to_matrix
 from gnssmocap.io.session import ImuStream
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -106,8 +111,12 @@ def test_config_validation():
         StanceConfig(gamma=-1.0)
     with pytest.raises(InputError, match="stance.erode_s"):
         StanceConfig(erode_s=-0.1)
+    with pytest.raises(InputError, match="stance.consistency_acc_mps2"):
+        StanceConfig(consistency_acc_mps2=0.0)
+    with pytest.raises(InputError, match="stance.consistency_window_s"):
+        StanceConfig(consistency_window_s=-1.0)
     assert StanceConfig().window_samples(240.0) == 13 and StanceConfig().window_samples(100.0) == 5
-    assert StanceConfig().acc_limit_mps2 == pytest.approx(1.0) and StanceConfig().gyr_limit_radps == pytest.approx(0.5)
+    assert StanceConfig().acc_limit_mps2 == pytest.approx(1.0) and StanceConfig().gyr_limit_radps == pytest.approx(0.7)
 
 
 def _ipol(trial: str, foot: str) -> ImuStream:
@@ -123,7 +132,9 @@ def test_real_feet_detected_stance_lies_outside_labelled_swings(trial):
     Each labelled [toe_off, heel_strike] pair is a swing. A zero-velocity detection inside a
     swing would pin a moving foot: at most 3 % of the detections (at the labels' edges) may
     fall there; the standing period before the walk is detected as still. Measured with the
-    defaults: 97.6-100 % of detected samples outside swings; 94-100 % of the standing period.
+    defaults: 98.0-100 % of detected samples outside swings; 86.5-97.5 % of the standing period
+    (the gravity-consistency test removes the last 0.3-0.6 s before the first step, where the
+    foot's a_L already changes by 0.2-0.4 m/s^2: weight shift and heel rise).
     (SHOE finds only the foot-flat part of stance, 5-37 % of the non-swing samples here: the
     heel and toe rockers are not zero-velocity.)
     """
@@ -142,4 +153,115 @@ def test_real_feet_detected_stance_lies_outside_labelled_swings(trial):
         n_det = np.sum(st & walk)
         if n_det:
             assert np.sum(st & walk & ~swing) / n_det >= 0.97
-        assert st[:lo].mean() > 0.9
+        assert st[:lo].mean() > 0.85
+
+
+def test_gyro_frame_specific_force_is_constant_for_a_still_rotating_sensor():
+    """A sensor at rest in L turning at a constant rate: f_S = R_LS^T (-g_L) rotates, f_W does not."""
+    rate, N = 200.0, 400
+    t = np.arange(N) / rate
+    w = np.array([0.3, -0.5, 0.8])  # rad/s, body frame, constant
+    q_LS = quat_exp(t[:, None] * w[None, :])  # R_LS(t) = Exp(w t)
+    f_S = np.einsum("kji,j->ki", quat_to_matrix(q_LS), [0.0, 0.0, 9.81])  # R_LS^T (-g_L)
+    f_W = gyro_frame_specific_force(t, f_S, np.tile(w, (N, 1)))
+    assert np.ptp(f_S, axis=0).max() > 5.0
+    np.testing.assert_allclose(f_W, np.tile(f_S[0], (N, 1)), atol=1e-9)
+
+
+def test_clipped_window_deviation_stays_inside_runs():
+    f = np.zeros((20, 3))
+    f[10:, 0] = 1.0  # a step between two runs is invisible when the runs are apart
+    m = np.ones(20, bool)
+    m[10] = False
+    d = clipped_window_deviation(f, m, 3)
+    assert np.isnan(d[10]) and np.nanmax(d) == pytest.approx(0.0, abs=1e-12)
+    d_joined = clipped_window_deviation(f, np.ones(20, bool), 3)
+    assert d_joined[9] == pytest.approx(np.sqrt(3 / 7 * 4 / 7))  # 3 of 7 samples at 1
+
+
+def _slow_pedal(rate=100.0, seed=2):
+    """Still 5 s, then a pedal starting to turn slowly (no rotation of the sensor), 5 s."""
+    rng = np.random.default_rng(seed)
+    N = int(10 * rate)
+    t = np.arange(N) / rate
+    # crank angle alpha(t) = c (t - 5)^3 for t > 5: speed 3 c r (t-5)^2, r = 0.17 m
+    tau = np.clip(t - 5.0, 0.0, None)
+    c, r = 0.1, 0.17
+    alpha, dalpha, ddalpha = c * tau**3, 3 * c * tau**2, 6 * c * tau
+    a_L = r * np.stack([ddalpha * np.cos(alpha) - dalpha**2 * np.sin(alpha), np.zeros(N),
+                        -ddalpha * np.sin(alpha) - dalpha**2 * np.cos(alpha)], axis=1)
+    acc = a_L + [0.0, 0.0, 9.81] + 0.02 * rng.standard_normal((N, 3))
+    gyr = 0.004 * rng.standard_normal((N, 3)) + np.deg2rad(0.5)
+    speed = r * dalpha
+    return ImuStream("foot_r", "foot_r", t, acc, gyr), speed
+
+
+def test_gravity_consistency_trims_slow_motion_at_the_end_of_a_long_run():
+    s, speed = _slow_pedal()
+    plain = detect_stance_samples(s, StanceConfig(consistency_window_s=0.0))
+    det = detect_stance_samples(s)
+    assert det[s.t_s < 4.5].all()  # the still part stays
+    end_plain = np.flatnonzero(np.diff(plain.astype(int)) == -1)[0]
+    end = np.flatnonzero(np.diff(det.astype(int)) == -1)[0]
+    # SHOE alone runs on to 0.46 m/s (8.0 s), the test ends the stance at 0.20 m/s (7.0 s)
+    assert speed[end_plain] > 0.4 and speed[end] < 0.25, (speed[end_plain], speed[end])
+    # short runs (SHOE dips while the pedal turns) are not the test's business
+    assert np.array_equal(det[end_plain + 1 :], plain[end_plain + 1 :])
+
+
+def test_gravity_consistency_leaves_short_runs_alone():
+    """Runs shorter than consistency_min_run_s are SHOE's alone, whatever D is."""
+    s, _ = _slow_pedal()
+    short = StanceConfig(consistency_min_run_s=20.0)
+    np.testing.assert_array_equal(detect_stance_samples(s, short), detect_stance_samples(s, StanceConfig(consistency_window_s=0.0)))
+
+
+def test_rest_gravity_reads_the_scale_error():
+    rng = np.random.default_rng(3)
+    N = 1000
+    acc = np.array([0.0, 0.0, 10.27]) + 0.01 * rng.standard_normal((N, 3))
+    gyr = 0.005 * rng.standard_normal((N, 3))
+    assert rest_gravity_mps2(acc, gyr, 5, 100.0, 9.81) == pytest.approx(10.27, abs=0.005)
+    # no quiet second: the nominal value
+    assert rest_gravity_mps2(acc, gyr + 1.0, 5, 100.0, 9.81) == 9.81
+    # more than 10 % off: not believed
+    assert rest_gravity_mps2(acc * 1.2, gyr, 5, 100.0, 9.81) == 9.81
+
+
+def test_stance_agreement_counts():
+    t = np.arange(0, 10.0, 0.1)
+    swings = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])  # stances [2, 3], [4, 5]
+    f = np.zeros(len(t), bool)
+    f[(t > 2.2) & (t < 2.8)] = True  # in the first stance
+    f[(t > 5.45) & (t < 5.65)] = True  # in a swing (2 instants)
+    a = stance_agreement(t, f, swings, (0.0, 10.0))
+    assert (a.stances, a.stances_with_zupt) == (2, 1) and a.share_stances_with_zupt == 0.5
+    assert (a.flagged, a.flagged_in_swing) == (7, 2)
+    assert a.share_flagged_in_swing == pytest.approx(2 / 7)
+    assert stance_agreement(t, f, swings, (0.0, 4.5)).stances == 1
+
+
+def test_biking_no_stance_outside_true_stops():
+    """Simulated ride (90 s: still, ride, brake, 10 s stop, ride; 85 rpm at 5 m/s, constant gear).
+
+    Stance while the bike moves faster than 0.05 m/s: 0.28 s (left) / 0.14 s (right) with the
+    defaults, 0.12 s of which is a blip per foot while braking at 2.3-2.5 m/s; without the
+    gravity-consistency test 2.5-2.7 s per foot (SHOE runs on ~2 s into every start and stop,
+    feet at up to 1.9 m/s). The true stops stay detected (feet resting on the pedals: zero
+    velocity is right there).
+    """
+    sim = pytest.importorskip("gnssmocap.sim")
+    b = sim.simulate(sim.SimConfig(scenario="biking", seed=0, duration_s=90.0))
+    speed = np.linalg.norm(b.truth.segments["pelvis"].v_L, axis=1)
+    for foot in ("foot_l", "foot_r"):
+        s = b.imus[foot]
+        det = detect_stance_samples(s)
+        plain = detect_stance_samples(s, StanceConfig(consistency_window_s=0.0))
+        moving = speed > 0.05
+        assert np.sum(det & moving) / s.rate_hz < 0.4, foot
+        assert np.sum(plain & moving) / s.rate_hz > 2.0, foot  # what the test removes
+        assert not det[speed > 3.0].any()
+        # apart from the one short braking blip, nothing above 0.15 m/s
+        blip = det & (speed > 0.15)
+        assert np.sum(blip) / s.rate_hz < 0.25, foot
+        assert det[speed < 1e-9].mean() > 0.99

@@ -12,6 +12,25 @@ with ybar_a the window mean of the specific force and g the local gravity magnit
 sample is stationary when T_n < gamma. Only the ratios sqrt(gamma) sigma_a and
 sqrt(gamma) sigma_w matter for the decision: a still foot may show at most about that much
 specific-force deviation (m/s^2) or angular rate (rad/s), window-averaged in the squared sense.
+
+Gravity-consistency test on long runs (beyond Skog et al.). Over a window as short as W, a foot
+that moves slowly without turning much (a bicycle pedal at low cadence: ~0.1 rad/s, ~0.2 m/s^2)
+is as quiet as a standing one, so SHOE's stance runs at a bike's stop run on for ~2 s into the
+ride. Over a longer time they are not: at rest the specific force is gravity, fixed in L, so
+rotated into one frame with the gyroscope,
+
+    f_W,n = R_WS,n y_a,n,   R_WS,n = prod_{k<n} Exp(y_w,k dt_k)   (any fixed frame W),
+
+it stays constant; a moving foot's a_L changes (the crank turns the pedal's centripetal
+acceleration). Every stance run at least ``consistency_min_run_s`` long must therefore satisfy
+
+    D_n = sqrt( mean_{k in Omega'_n} ||f_W,k - mean_{Omega'_n} f_W||^2 ) <= consistency_acc_mps2,
+
+Omega'_n the samples of a window of ``consistency_window_s`` centred on n, clipped to the run.
+Samples that fail are removed and D recomputed on what is left, until nothing fails (the run is
+peeled back from the moving end to where the foot is still). Shorter runs — a walking or running
+foot-flat phase (< 1 s) — are left to SHOE alone: on real feet the heel and toe rockers give
+them D of 0.25-0.5 m/s^2 (lever-arm accelerations the gyroscope does not compensate).
 ``StanceConfig`` documents the defaults; ``docs/preprocessing.md`` the measurements behind them.
 """
 
@@ -23,6 +42,7 @@ import numpy as np
 
 from gnssmocap.errors import InputError
 from gnssmocap.io.session import ImuStream
+from gnssmocap.models.rotations import quat_exp, quat_mul, quat_normalize, quat_rotate
 
 
 @dataclass(frozen=True)
@@ -34,17 +54,26 @@ class StanceConfig:
         long enough to average sensor noise, short against a running stance (~0.2 s) so the
         stance edges move by at most ~W/2 samples.
     sigma_acc_mps2, sigma_gyr_radps: the noise standard deviations of the test statistic
-        (defaults 0.02 m/s^2 and 0.01 rad/s). They are tuning values, not the sensor's noise
+        (defaults 0.02 m/s^2 and 0.014 rad/s). They are tuning values, not the sensor's noise
         (OpenShoe, the reference implementation of Skog et al., uses 0.01 m/s^2 and 0.1 deg/s
         with gamma = 3e4, i.e. limits of 1.7 m/s^2 and 0.3 rad/s). With gamma below they give
-        the limits sqrt(gamma) sigma_a = 1.0 m/s^2 and sqrt(gamma) sigma_w = 0.5 rad/s
-        (29 deg/s): above MEMS noise (~0.02 m/s^2, ~0.2 deg/s at 240 Hz), gyro biases
-        (~1 deg/s) and accelerometer scale errors at rest (|f| up to g + 0.46 m/s^2 on real
-        Xsens MTw data); below a moving foot (swing: > 5 m/s^2 and > 3 rad/s; pedalling:
-        ~10 m/s^2 of centripetal acceleration). A foot rocking at 0.5 rad/s about a point
-        0.1 m away moves at 0.05 m/s: the zero-velocity term's sigma should allow that.
+        the limits sqrt(gamma) sigma_a = 1.0 m/s^2 and sqrt(gamma) sigma_w = 0.7 rad/s
+        (40 deg/s): above MEMS noise (~0.02 m/s^2, ~0.2 deg/s at 240 Hz), gyro biases
+        (~1 deg/s) and accelerometer scale errors at rest; below a moving foot (swing:
+        > 5 m/s^2 and > 3 rad/s; pedalling: ~10 m/s^2 of centripetal acceleration). The gyro
+        limit is set by real feet: the quietest 0.05 s of a foot-flat phase of the Voisard et
+        al. trial 1-1 still turns at 0.1-0.35 rad/s, and the test's sum of squares shares the
+        budget with the specific force; at 0.5 rad/s 3 of its 16 left-foot stances got no
+        zero-velocity instant, at 0.7 none is missed and none falls in a swing. A foot rocking
+        at 0.7 rad/s about a point 0.1 m away moves at 0.07 m/s.
     gamma: the threshold on T_n (dimensionless). Default 2500 (with the sigmas above).
-    gravity_mps2: g in the test (m/s^2).
+    gravity_mps2: g in the test (m/s^2), unless ``gravity_from_rest`` finds the sensor's own.
+    gravity_from_rest: use the accelerometer's reading at rest as g (default True): the median
+        of ||y_a|| over the quiet samples (window-RMS angular rate below 0.1 rad/s and
+        specific-force scatter below 0.1 m/s^2), when there are at least 0.5 s of them and it
+        lies within 10 % of ``gravity_mps2``. A scale error is otherwise charged to every
+        sample: the left-foot MTw of the Voisard et al. trials 1-1 and 10-1 reads 10.27 m/s^2
+        at rest, (0.46 / sigma_a)^2 = 530 of the 2500 budget, and loses 3 of 16 stances.
     min_stance_s: stationary runs shorter than this (s) are dropped (0 keeps all). Default
         0.06 s: a momentary dip of the statistic in a swing or a pedal stroke (measured: a
         0.046 s dip at 3.2 m/s on a simulated bike) is not a stance; the simulator's running
@@ -52,22 +81,40 @@ class StanceConfig:
     erode_s: shrink every stationary run by this much (s) at both ends (default 0): a positive
         value trades recall for precision (a missed zero-velocity instant costs little, a false
         one pins a moving foot).
+    consistency_window_s: window of the gravity-consistency test D_n (module docstring), s;
+        0 switches the test off. Default 1.0 s: long against the pedal-stroke changes it must
+        see (at 0.25 m/s a 1 s window sees D ~0.4 m/s^2 on the simulated bike), short enough
+        that a gyroscope bias of 1 deg/s turns g by only 1 deg in it (D ~0.05 m/s^2).
+    consistency_acc_mps2: the limit on D_n (m/s^2). Default 0.2: four times D on a still foot
+        (0.05 m/s^2: MTw-class noise and bias over 1 s, simulated and real alike); the median
+        D of the real Voisard et al. standing periods is 0.04-0.07 m/s^2.
+    consistency_min_run_s: stance runs at least this long (s) get the test. Default 1.0 s:
+        longer than any foot-flat phase of gait (~0.1-0.6 s), so walking and running stances
+        are decided by SHOE alone; standing, and a pedal at a stop, are tested.
     """
 
     window_s: float = 0.05
     sigma_acc_mps2: float = 0.02
-    sigma_gyr_radps: float = 0.01
+    sigma_gyr_radps: float = 0.014
     gamma: float = 2500.0
     gravity_mps2: float = 9.81
+    gravity_from_rest: bool = True
     min_stance_s: float = 0.06
     erode_s: float = 0.0
+    consistency_window_s: float = 1.0
+    consistency_acc_mps2: float = 0.2
+    consistency_min_run_s: float = 1.0
 
     def __post_init__(self) -> None:
+        for name in ("consistency_acc_mps2",):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and not np.isnan(v)):
+                raise InputError(f"must be a positive number (inf: no limit), got {v!r}", field=f"stance.{name}")
         for name in ("window_s", "sigma_acc_mps2", "sigma_gyr_radps", "gamma", "gravity_mps2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"must be a positive number, got {v!r}", field=f"stance.{name}")
-        for name in ("min_stance_s", "erode_s"):
+        for name in ("min_stance_s", "erode_s", "consistency_window_s", "consistency_min_run_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"must be a non-negative number, got {v!r}", field=f"stance.{name}")
@@ -96,20 +143,46 @@ def _moving_sum(x: np.ndarray, W: int) -> np.ndarray:
     return c[W:] - c[:-W]
 
 
-def shoe_statistic(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig) -> np.ndarray:
-    """SHOE test statistic T_n (Skog et al. 2010, eq. 11) per sample, window W centred on n.
+def shoe_statistic(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig, gravity_mps2: float | None = None
+                   ) -> np.ndarray:
+    """SHOE test statistic T_n (Skog et al. 2010, eq. 11) per sample, window W centred on n;
+    g = ``gravity_mps2``, default ``cfg.gravity_mps2``.
 
     Uses sum ||y_a - g u||^2 = sum ||y_a||^2 - 2 g u . sum y_a + W g^2 with u = ybar_a/||ybar_a||,
     and u . sum y_a = W ||ybar_a||, so every term is a moving sum.
     """
     acc = np.asarray(acc_S, float)
     gyr = np.asarray(gyr_S, float)
-    g = cfg.gravity_mps2
+    g = cfg.gravity_mps2 if gravity_mps2 is None else float(gravity_mps2)
     S_a = _moving_sum(acc, W)  # (N, 3)
     S_a2 = _moving_sum(np.sum(acc * acc, axis=1), W)
     S_w2 = _moving_sum(np.sum(gyr * gyr, axis=1), W)
     acc_term = np.maximum(S_a2 - 2.0 * g * np.linalg.norm(S_a, axis=1) + W * g * g, 0.0)
     return (acc_term / cfg.sigma_acc_mps2**2 + S_w2 / cfg.sigma_gyr_radps**2) / W
+
+
+#: quiet-sample limits of ``rest_gravity_mps2``: window-RMS angular rate (rad/s), specific-force
+#: scatter about its window mean (m/s^2), the least quiet time (s), the accepted relative deviation
+REST_GYR_RADPS = 0.1
+REST_ACC_SCATTER_MPS2 = 0.1
+REST_MIN_S = 0.5
+REST_MAX_REL_DEV = 0.1
+
+
+def rest_gravity_mps2(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, rate_hz: float, nominal_mps2: float) -> float:
+    """The accelerometer's ||y_a|| at rest (m/s^2): its median over the quiet samples (limits
+    above, over windows of W samples), or ``nominal_mps2`` when there are fewer than
+    ``REST_MIN_S`` of them or the median is more than ``REST_MAX_REL_DEV`` off."""
+    acc = np.asarray(acc_S, float)
+    gyr = np.asarray(gyr_S, float)
+    w_rms = np.sqrt(_moving_sum(np.sum(gyr * gyr, axis=1), W) / W)
+    mean = _moving_sum(acc, W) / W
+    scatter = np.sqrt(np.maximum(_moving_sum(np.sum(acc * acc, axis=1), W) / W - np.sum(mean * mean, axis=1), 0.0))
+    quiet = (w_rms < REST_GYR_RADPS) & (scatter < REST_ACC_SCATTER_MPS2)
+    if np.sum(quiet) < REST_MIN_S * rate_hz:
+        return float(nominal_mps2)
+    g = float(np.median(np.linalg.norm(acc[quiet], axis=1)))
+    return g if abs(g / nominal_mps2 - 1.0) <= REST_MAX_REL_DEV else float(nominal_mps2)
 
 
 def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,15 +203,90 @@ def clean_runs(t_s: np.ndarray, mask: np.ndarray, min_duration_s: float, erode_s
     return out
 
 
+def gyro_frame_specific_force(t_s: np.ndarray, acc_S: np.ndarray, gyr_S: np.ndarray) -> np.ndarray:
+    """(N, 3) f_W,n = R_WS,n y_a,n: the specific force rotated into the sensor frame at the first
+    sample by the integrated gyroscope, R_WS,n = Exp(y_w,0 dt_0) ... Exp(y_w,n-1 dt_n-1).
+
+    The products are formed as a parallel prefix product (Hillis-Steele, log2 N vectorised
+    quaternion products, Hamilton convention of ``models.rotations``). Zero-order hold of the
+    rate over each sample interval: the test only compares f_W within ~1 s, where the
+    integration error (< 1e-3 rad at 5 rad/s and 100 Hz per interval, systematic only in
+    coning) is far below its 0.2 m/s^2 (1.2 deg) limit.
+    """
+    t = np.asarray(t_s, float)
+    gyr = np.asarray(gyr_S, float)
+    q = np.empty((len(t), 4))
+    q[0] = (1.0, 0.0, 0.0, 0.0)
+    q[1:] = quat_exp(gyr[:-1] * np.diff(t)[:, None])
+    n = 1
+    while n < len(q):
+        q[n:] = quat_mul(q[:-n], q[n:])  # the right side is evaluated before the assignment
+        n *= 2
+    return quat_rotate(quat_normalize(q), np.asarray(acc_S, float))
+
+
+def clipped_window_deviation(f_W: np.ndarray, mask: np.ndarray, half_width: int) -> np.ndarray:
+    """(N,) D_n: RMS deviation of ``f_W`` from its mean over samples n-h..n+h clipped to the True
+    run of ``mask`` containing n (NaN outside runs). Cumulative sums: O(N)."""
+    N = len(mask)
+    idx = np.arange(N)
+    run_lo = np.zeros(N, np.int64)
+    run_hi = np.zeros(N, np.int64)
+    for a, b in zip(*_runs(mask)):
+        run_lo[a:b] = a
+        run_hi[a:b] = b
+    lo = np.maximum(idx - half_width, run_lo)
+    hi = np.minimum(idx + half_width + 1, run_hi)
+    c1 = np.vstack([np.zeros((1, 3)), np.cumsum(f_W, axis=0)])
+    c2 = np.r_[0.0, np.cumsum(np.sum(f_W * f_W, axis=1))]
+    n = np.maximum(hi - lo, 1)
+    mean = (c1[hi] - c1[lo]) / n[:, None]
+    # E|f|^2 - |E f|^2 cancels catastrophically for |f| ~ 9.8 and D ~ 0.05 only below ~1e-6 m/s^2
+    d = np.sqrt(np.maximum((c2[hi] - c2[lo]) / n - np.sum(mean * mean, axis=1), 0.0))
+    d[~mask] = np.nan
+    return d
+
+
+def gravity_consistent(t_s: np.ndarray, f_W: np.ndarray, still: np.ndarray, cfg: StanceConfig, rate_hz: float,
+                       max_rounds: int = 200) -> np.ndarray:
+    """Peel the stance runs of at least ``cfg.consistency_min_run_s`` back to where D_n <=
+    ``cfg.consistency_acc_mps2`` (module docstring); shorter runs are kept as they are."""
+    still = still.copy()
+    h = max(1, int(round(0.5 * cfg.consistency_window_s * rate_hz)))
+    t = np.asarray(t_s, float)
+    tested = np.zeros(len(still), bool)
+    for a, b in zip(*_runs(still)):
+        if t[b - 1] - t[a] + 1e-12 >= cfg.consistency_min_run_s:
+            tested[a:b] = True
+    for _ in range(max_rounds):
+        m = still & tested
+        if not m.any():
+            break
+        bad = m & (clipped_window_deviation(f_W, m, h) > cfg.consistency_acc_mps2)
+        if not bad.any():
+            break
+        still &= ~bad
+    return still
+
+
 def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None) -> np.ndarray:
-    """(N,) bool: the SHOE decision T_n < gamma at every sample of ``stream``, runs cleaned."""
+    """(N,) bool: the SHOE decision T_n < gamma at every sample of ``stream`` (g the sensor's
+    reading at rest with ``gravity_from_rest``), runs shorter than ``min_stance_s`` dropped, long runs peeled by the gravity-consistency test, then eroded."""
     cfg = cfg or StanceConfig()
     t = np.asarray(stream.t_s, float)
     if len(t) < 3:
         raise InputError("stance detection needs at least 3 samples", field=f"/imu/{stream.name}/t_s")
     W = cfg.window_samples(stream.rate_hz)
-    T = shoe_statistic(stream.acc_S, stream.gyr_S, W, cfg)
+    g = cfg.gravity_mps2
+    if cfg.gravity_from_rest:
+        g = rest_gravity_mps2(stream.acc_S, stream.gyr_S, W, stream.rate_hz, cfg.gravity_mps2)
+    T = shoe_statistic(stream.acc_S, stream.gyr_S, W, cfg, g)
     still = T < cfg.gamma
+    if cfg.min_stance_s > 0:
+        still = clean_runs(t, still, cfg.min_stance_s)
+    if cfg.consistency_window_s > 0 and np.isfinite(cfg.consistency_acc_mps2) and still.any():
+        f_W = gyro_frame_specific_force(t, stream.acc_S, stream.gyr_S)
+        still = gravity_consistent(t, f_W, still, cfg, stream.rate_hz)
     if cfg.min_stance_s > 0 or cfg.erode_s > 0:
         still = clean_runs(t, still, cfg.min_stance_s, cfg.erode_s)
     return still
@@ -169,3 +317,53 @@ def detect_stance(
     """
     still = detect_stance_samples(stream, cfg)
     return samples_to_instants(np.asarray(stream.t_s, float) + t_offset_s, still, t_proc)
+
+
+@dataclass(frozen=True)
+class StanceAgreement:
+    """Zero-velocity flags against annotated swings (the two figures a navigation filter needs).
+
+    stances: annotated stances inside the counted span (heel strike of one swing to the toe-off
+    of the next); stances_with_zupt: those with at least one flagged time inside (edges
+    included); share_stances_with_zupt = their ratio. flagged: flagged times inside the span;
+    flagged_in_swing: those strictly inside an annotated swing (toe-off < t < heel-strike);
+    share_flagged_in_swing = their ratio (0 when nothing is flagged).
+    """
+
+    stances: int
+    stances_with_zupt: int
+    share_stances_with_zupt: float
+    flagged: int
+    flagged_in_swing: int
+    share_flagged_in_swing: float
+
+    def to_dict(self) -> dict:
+        return {f: getattr(self, f) for f in self.__dataclass_fields__}
+
+
+def stance_agreement(t_s: np.ndarray, flags: np.ndarray, swings_s: np.ndarray, span_s: tuple[float, float]) -> StanceAgreement:
+    """Compare per-time zero-velocity ``flags`` at ``t_s`` (samples or processing instants, same
+    clock as the events) with annotated swings ``swings_s`` (M, 2) [toe-off, heel-strike] (s),
+    counting only times within ``span_s`` (e.g. the annotated trial)."""
+    t = np.asarray(t_s, float)
+    f = np.asarray(flags, bool)
+    sw = np.asarray(swings_s, float).reshape(-1, 2)
+    if t.shape != f.shape:
+        raise InputError(f"flags {f.shape} do not match times {t.shape}", field="stance_agreement.flags")
+    lo, hi = float(span_s[0]), float(span_s[1])
+    inside = (t >= lo - 1e-9) & (t <= hi + 1e-9)
+    stances = [(b, a) for b, a in zip(sw[:-1, 1], sw[1:, 0]) if b >= lo - 1e-9 and a <= hi + 1e-9]
+    hit = sum(bool(np.any(f & (t >= b - 1e-9) & (t <= a + 1e-9))) for b, a in stances)
+    in_swing = np.zeros(len(t), bool)
+    for a, b in sw:
+        in_swing |= (t > a + 1e-9) & (t < b - 1e-9)
+    n_flag = int(np.sum(f & inside))
+    n_bad = int(np.sum(f & inside & in_swing))
+    return StanceAgreement(
+        stances=len(stances),
+        stances_with_zupt=int(hit),
+        share_stances_with_zupt=hit / len(stances) if stances else float("nan"),
+        flagged=n_flag,
+        flagged_in_swing=n_bad,
+        share_flagged_in_swing=n_bad / n_flag if n_flag else 0.0,
+    )

@@ -1,0 +1,73 @@
+"""x-io foot-mounted walk (short_walk.csv, NGIMU, ~400 Hz, closed loop): single-foot tracker drift.
+
+The foot ends where it started, so |p_end - p_start| of the smoothed foot is the drift.
+Measured (``benchmarks/real.py``): 0.261 m 3D, 0.138 m horizontal with the importer's clock
+(x-io: 0.082 m, gaitmap RtsKalman: 0.044 m); every row as a sample at the raw 397.4 Hz
+rows-per-span rate: 0.407 m. Bounds: 0.35 m 3D / 0.25 m horizontal (~1.5 % / 1 % of the
+23.5 m path, a third above what we measure), and the clock comparison by a clear margin.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gnssmocap import api
+from gnssmocap.io.imu_import import STANDARD_GRAVITY_MPS2, import_imu, read_table
+from gnssmocap.io.session import ImuStream, Session, Subject
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+WALK = REAL / "imu" / "xio_gait_tracking" / "short_walk.csv"
+
+pytestmark = pytest.mark.skipif(not WALK.is_file(), reason="real data folder ../shared/data/real absent")
+
+
+def _drift(stream: ImuStream):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = api.estimate(Session(imus={"foot_r": stream}, subject=Subject(height_m=1.80)),
+                           api.EstimatorConfig(sensor_set="single_foot_r"))
+    p = est.sensors["foot_r"].p_L
+    return est, np.linalg.norm(p[-1] - p[0]), np.linalg.norm(p[-1, :2] - p[0, :2])
+
+
+@pytest.fixture(scope="module")
+def imported():
+    return import_imu(WALK, "foot_r")
+
+
+def test_importer_clock_is_the_stamps_own(imported):
+    """Duplicates dropped, gaps filled, the fitted rate between the raw row rate and 400 Hz."""
+    c = imported.report.clock
+    assert c.duplicate_rows > 150 and c.samples_interpolated > 150
+    assert c.rate_rows_hz < c.rate_hz < 400.0
+    assert c.rate_hz == pytest.approx(398.31, abs=0.05)
+
+
+def test_single_foot_drift_without_gnss(imported):
+    est, d3, dh = _drift(imported.stream)
+    assert est.converged and est.sensor_set == "single_foot_r"
+    assert not any("GNSS:" in line for line in est.log)  # no GNSS in the session: terms off
+    assert d3 < 0.35 and dh < 0.25, (d3, dh)
+    p = est.sensors["foot_r"].p_L
+    path = np.sum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))
+    assert 20.0 < path < 27.0  # x-io: "a ~25 m walk"
+    # the foot rests at the start (15 s) and the end: zero-velocity there, and in most strides
+    assert est.stance["foot_r"][: int(10 / 0.1)].all() and est.stance["foot_r"][-20:].all()
+
+
+def test_rows_as_samples_at_the_raw_rate_drifts_more(imported):
+    """A reader that takes every row as a sample (duplicates kept, gaps closed) at the raw
+    rows-per-span rate misplaces samples by up to a few periods: measured 0.407 m vs 0.261 m."""
+    tab = read_table(WALK)
+    gi = [tab.names.index(f"Gyroscope {a} (deg/s)") for a in "XYZ"]
+    ai = [tab.names.index(f"Accelerometer {a} (g)") for a in "XYZ"]
+    rate = imported.report.clock.rate_rows_hz
+    naive = ImuStream("foot_r", "foot_r", np.arange(len(tab.data)) / rate,
+                      tab.data[:, ai] * STANDARD_GRAVITY_MPS2, np.deg2rad(tab.data[:, gi]))
+    _, d3_imp, _ = _drift(imported.stream)
+    _, d3_naive, _ = _drift(naive)
+    assert d3_naive > 1.3 * d3_imp, (d3_naive, d3_imp)
