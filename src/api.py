@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import os
 
-from gnssmocap.estimator.config import EstimatorConfig, SolverOptions, Terms
+from gnssmocap.estimator.config import EstimatorConfig, Robust, SolverOptions, Terms
 from gnssmocap.estimator.estimate import Estimate
 from gnssmocap.io.session import Session
 
 __all__ = [
     "EstimatorConfig",
     "SolverOptions",
+    "Robust",
     "Terms",
     "Estimate",
     "Session",
@@ -56,11 +57,14 @@ def simulate(**kwargs) -> Session:
     return _simulate(SimConfig(**kwargs))
 
 
-def estimate(session: Session, cfg: EstimatorConfig | None = None, progress: bool = False) -> Estimate:
-    """Estimate with the smoother or the filter (``cfg.solver``)."""
+def estimate(session: Session, cfg: EstimatorConfig | None = None, progress: bool = False, codegen=None) -> Estimate:
+    """Estimate with the smoother or the filter (``cfg.solver``).
+
+    ``codegen=True`` (or a ``gnssmocap.estimator.codegen.CodegenOptions``) evaluates the
+    stage functions from generated, compiled C (built once, cached); same result."""
     from gnssmocap.estimator.estimate import estimate as _estimate
 
-    return _estimate(session, cfg or EstimatorConfig(), progress=progress)
+    return _estimate(session, cfg or EstimatorConfig(), progress=progress, codegen=codegen)
 
 
 def save_result(est: Estimate, path: str | os.PathLike, overwrite: bool = False) -> None:

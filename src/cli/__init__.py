@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "simulate",
     "info",
     "estimate",
+    "export_solver",
     "evaluate",
     "import_",
     "sync",

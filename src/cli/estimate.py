@@ -25,7 +25,11 @@ def register(sub) -> None:
         metavar="MODE",
         help="joint constraints c_bio: 'constraint' (hard, default), 'penalty' or 'penalty:SIGMA_M', or 'off'",
     )
-    p.add_argument("--codegen", action="store_true", help="use compiled generated C code for the stage functions")
+    p.add_argument("--codegen", action="store_true",
+                   help="evaluate the stage functions from generated C, compiled with gcc once and cached in "
+                   "$GNSSMOCAP_CACHE or ~/.cache/gnssmocap (same result, faster)")
+    p.add_argument("--solver-dir", metavar="DIR",
+                   help="run on a solver exported by 'gnssmocap export-solver' (its configuration and compiled library)")
     p.add_argument("--config", metavar="FILE.toml", help="configuration file (see README: Configuration)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration value, e.g. --set terms.hinge=off --set solver_options.max_iter=50")
@@ -35,13 +39,14 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def build_config(args):
-    import dataclasses
-
+def build_config(args, base=None):
     from gnssmocap.errors import InputError
     from gnssmocap.estimator.config import EstimatorConfig
 
-    cfg = EstimatorConfig.from_toml(args.config) if args.config else EstimatorConfig()
+    if base is not None:
+        cfg = base
+    else:
+        cfg = EstimatorConfig.from_toml(args.config) if args.config else EstimatorConfig()
     sets = list(args.overrides)
     if args.solver:
         sets.append(f"solver={args.solver}")
@@ -67,8 +72,6 @@ def build_config(args):
             raise InputError(f"--max-time must be positive, got {args.max_time}")
         sets.append(f"solver_options.max_time_s={args.max_time}")
     cfg = cfg.with_overrides(sets) if sets else cfg
-    if args.codegen:
-        cfg = dataclasses.replace(cfg, codegen=True) if hasattr(cfg, "codegen") else cfg
     return cfg
 
 
@@ -76,14 +79,25 @@ def run(args: argparse.Namespace) -> int:
     from gnssmocap import api
     from gnssmocap.io.atomic import check_writable_target
 
-    if args.codegen:
-        from gnssmocap.errors import InputError
+    from gnssmocap.errors import InputError
 
-        raise InputError("--codegen is not available in this version (issue 6)")
-    cfg = build_config(args)
+    codegen = None
+    if args.solver_dir:
+        from gnssmocap.estimator.export import ExportedSolver
+
+        if args.codegen or args.config or args.solver or args.window is not None:
+            raise InputError("--solver-dir brings its own configuration and code; leave out --codegen, --config, --solver and --window")
+        codegen = ExportedSolver.open(args.solver_dir)
+        cfg = codegen.config
+        if args.overrides or args.no_gnss or args.no_contacts or args.joints or args.max_time is not None:
+            cfg = build_config(args, base=cfg)  # the library must still fit: checked per stage
+    else:
+        cfg = build_config(args)
+        if args.codegen:
+            codegen = True
     check_writable_target(args.output, overwrite=args.force)
     session = api.load_session(args.session)
-    est = api.estimate(session, cfg, progress=not args.quiet)
+    est = api.estimate(session, cfg, progress=not args.quiet, codegen=codegen)
     api.save_result(est, args.output, overwrite=args.force)
     st = est.stats
     msg = (

@@ -10,7 +10,12 @@ scattered into the global vectors and matrices by index maps computed once with 
 The result is handed to ``nlpsol`` as ``grad_f``, ``jac_g`` and ``hess_lag``, so CasADi never
 differentiates the horizon.
 
-Cost stages contribute ``1/2 ||r(z, theta)||^2`` (r already whitened by its sigma); constraint
+Cost stages contribute ``1/2 ||r(z, theta)||^2`` (r already whitened by its sigma); scalar
+stages contribute ``f(z, theta)`` itself; quadratic stages contribute
+``1/2 d^T H d + g^T d`` with ``d = z - z_bar`` and ``theta = [z_bar, g, H (column-major)]`` (the
+filter's arrival prior: its value, gradient ``H d + g`` and Hessian ``H`` are written directly
+in the assembled graph — as one SX expression the dense 113 x 113 form was 64,000
+instructions, which neither the SX virtual machine nor gcc handle gracefully); constraint
 stages contribute rows ``lbg <= g(z, theta) <= ubg``. The Hessian of the Lagrangian is exact
 by default (``J^T J + sum_i r_i grad^2 r_i`` for cost stages) or Gauss-Newton for the cost
 stages (``hessian="gauss-newton"``, constraint curvature always exact).
@@ -24,6 +29,23 @@ import casadi as ca
 import numpy as np
 
 
+KINDS = ("cost", "robust", "scalar", "quadratic", "constraint")
+LOSSES = ("huber", "cauchy")
+
+
+def robust_rho(loss: str, s, c):
+    """rho(s) and rho'(s) of a robust loss on s = |r|^2 with scale c (config.Robust):
+    pseudo-Huber ``2 c^2 (sqrt(1 + s/c^2) - 1)``, Cauchy ``c^2 log(1 + s/c^2)``; rho(s) ~ s
+    and rho' ~ 1 near zero. Works on numpy arrays and CasADi expressions."""
+    c2 = c * c
+    if loss == "huber":
+        root = (1 + s / c2) ** 0.5
+        return 2 * c2 * (root - 1), 1 / root
+    if loss == "cauchy":
+        return c2 * (np.log(1 + s / c2) if isinstance(s, np.ndarray) else ca.log(1 + s / c2)), 1 / (1 + s / c2)
+    raise ValueError(f"unknown loss {loss!r}")
+
+
 @dataclass
 class Stage:
     """One block of the NLP repeated over ``n_inst`` instances.
@@ -31,7 +53,11 @@ class Stage:
     fun: casadi.Function ``(z, theta) -> out`` with dense column inputs/outputs.
     var_idx: (n_inst, n_z) indices into the decision vector (no repeats within a row).
     par_idx: (n_inst, n_theta) indices into the parameter vector.
-    kind: ``"cost"`` (out is a whitened residual) or ``"constraint"`` (out is g).
+    kind: ``"cost"`` (out is a whitened residual), ``"robust"`` (out is a whitened residual r,
+        the cost ``1/2 rho(|r|^2)`` with ``loss`` and the scale c as theta's last entry),
+        ``"scalar"`` (out is the cost),
+        ``"quadratic"`` (a quadratic form, see the module docstring; ``fun`` gives its value) or
+        ``"constraint"`` (out is g).
     term: the name under which its cost is reported (several stages may share one term).
     lbg, ubg: (n_g,) bounds per instance for a constraint stage (broadcast over instances).
     """
@@ -44,12 +70,15 @@ class Stage:
     par_idx: np.ndarray
     lbg: np.ndarray | None = None
     ubg: np.ndarray | None = None
+    loss: str | None = None  # robust stages: "huber" | "cauchy" (scale = last theta entry)
 
     def __post_init__(self) -> None:
         self.var_idx = np.asarray(self.var_idx, dtype=np.int64).reshape(len(self.var_idx), -1)
         self.par_idx = np.asarray(self.par_idx, dtype=np.int64).reshape(len(self.var_idx), -1)
-        if self.kind not in ("cost", "constraint", "scalar"):
-            raise ValueError(f"stage {self.name}: kind must be cost, scalar or constraint")
+        if self.kind not in KINDS:
+            raise ValueError(f"stage {self.name}: kind must be one of {', '.join(KINDS)}")
+        if (self.kind == "robust") != (self.loss is not None) or (self.loss is not None and self.loss not in LOSSES):
+            raise ValueError(f"stage {self.name}: a robust stage needs a loss in {LOSSES} (and only a robust stage)")
         n_z = self.fun.size1_in(0)
         n_t = self.fun.size1_in(1)
         if self.var_idx.shape[1] != n_z or self.par_idx.shape[1] != n_t:
@@ -61,6 +90,8 @@ class Stage:
             s = np.sort(self.var_idx, axis=1)
             if np.any(s[:, 1:] == s[:, :-1]):
                 raise ValueError(f"stage {self.name}: a variable appears twice in one instance")
+        if self.kind == "quadratic" and n_t != 2 * n_z + n_z * n_z:
+            raise ValueError(f"stage {self.name}: a quadratic stage needs theta = [z_bar, g, H] ({2 * n_z + n_z * n_z}), got {n_t}")
         if self.kind == "constraint":
             n_g = self.fun.size1_out(0)
             self.lbg = np.zeros(n_g) if self.lbg is None else np.broadcast_to(self.lbg, (n_g,)).astype(float)
@@ -117,6 +148,7 @@ class _StageDerivs:
     jac_cols: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     hess_i: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     hess_j: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    f_rj: ca.Function | None = None  # (z, th) -> (out, dense d out / dz); None: built in-process
 
 
 #: SX functions with common-subexpression elimination (the Hessian blocks repeat a lot)
@@ -125,12 +157,28 @@ _FOPTS = {"cse": True}
 
 _DERIV_CACHE: dict = {}
 _RJ_CACHE: dict = {}
+_RJ_MAP: dict = {}
+
+
+def residual_jacobian_function(stage: Stage) -> ca.Function:
+    """``(z, th) -> (out, d out/dz dense)`` of a cost or constraint stage (cached per function)."""
+    key = id(stage.fun)
+    hit = _RJ_CACHE.get(key)
+    if hit is not None and hit[0] is stage.fun:
+        return hit[1]
+    fun = stage.fun
+    z = ca.SX.sym("z", fun.size1_in(0))
+    th = ca.SX.sym("th", fun.size1_in(1))
+    out = fun(z, th)
+    F = ca.Function(f"{stage.name}_rj", [z, th], [out, ca.densify(ca.jacobian(out, z))], _FOPTS)
+    _RJ_CACHE[key] = (stage.fun, F)
+    return F
 
 
 def _derive(stage: Stage, hessian: str) -> _StageDerivs:
-    """Derivative functions of a stage, cached per (stage function, kind, Hessian mode):
+    """Derivative functions of a stage, cached per (stage function, kind, loss, Hessian mode):
     problems of several sizes (the filter's windows) share them."""
-    key = (id(stage.fun), stage.kind, hessian)
+    key = (id(stage.fun), stage.kind, stage.loss, hessian)
     hit = _DERIV_CACHE.get(key)
     if hit is not None and hit[0] is stage.fun:
         d = hit[1]
@@ -142,15 +190,26 @@ def _derive(stage: Stage, hessian: str) -> _StageDerivs:
 
 def _derive_uncached(stage: Stage, hessian: str) -> _StageDerivs:
     fun = stage.fun
+    if stage.kind == "quadratic":  # assembled directly (module docstring): only the pattern
+        n_z = fun.size1_in(0)
+        hi, hj = np.triu_indices(n_z)
+        return _StageDerivs(stage, None, None, None, hess_i=hi.astype(np.int64), hess_j=hj.astype(np.int64))
     z = ca.SX.sym("z", fun.size1_in(0))
     th = ca.SX.sym("th", fun.size1_in(1))
     out = fun(z, th)
-    if stage.kind in ("cost", "scalar"):
+    if stage.kind in ("cost", "scalar", "robust"):
         lam = ca.SX.sym("lam_f")
         if stage.kind == "scalar":  # out is the cost itself (e.g. a quadratic form)
             f = out
             grad = ca.gradient(f, z)
             H = ca.hessian(f, z)[0]
+        elif stage.kind == "robust":
+            rho, drho = robust_rho(stage.loss, ca.sumsqr(out), th[th.numel() - 1])
+            f = 0.5 * rho
+            J = ca.jacobian(out, z)
+            grad = drho * ca.mtimes(J.T, out)
+            # exact, or Gauss-Newton with the IRLS weight rho'(s) (positive semi-definite)
+            H = ca.hessian(f, z)[0] if hessian == "exact" else drho * ca.mtimes(J.T, J)
         else:
             f = 0.5 * ca.sumsqr(out)
             J = ca.jacobian(out, z)
@@ -228,10 +287,32 @@ class AssembledNLP:
             n = s.n_inst
             Z = ca.reshape(X[s.var_idx.ravel().tolist()], s.var_idx.shape[1], n)
             TH = ca.reshape(P[s.par_idx.ravel().tolist()], s.par_idx.shape[1], n) if s.par_idx.shape[1] else ca.MX(0, n)
+            if s.kind == "quadratic":
+                n_z = s.var_idx.shape[1]
+                tri = (2 * n_z + d.hess_j * n_z + d.hess_i).tolist()  # H[i, j], column-major
+                vals, grads, hs = [], [], []
+                for k in range(n):
+                    z, th = Z[:, k], TH[:, k]
+                    dz = z - th[:n_z]
+                    Hd = ca.mtimes(ca.reshape(th[2 * n_z :], n_z, n_z), dz)
+                    vals.append(0.5 * ca.dot(dz, Hd) + ca.dot(th[n_z : 2 * n_z], dz))
+                    grads.append(Hd + th[n_z : 2 * n_z])
+                    hs.append(LF * th[tri])
+                total = ca.sum1(ca.vertcat(*vals))
+                f_parts.append(total)
+                term_vals[s.term].append(total)
+                grad_parts.append(ca.vertcat(*grads))
+                grad_targets.append(s.var_idx.ravel())
+                h_parts.append(ca.vertcat(*hs))
+                gi = s.var_idx[:, d.hess_i].ravel()
+                gj = s.var_idx[:, d.hess_j].ravel()
+                h_rows.append(np.minimum(gi, gj))
+                h_cols.append(np.maximum(gi, gj))
+                continue
             fmap = d.f_grad.map(n, "serial")
             _, gnz = fmap(Z, TH)
             val = d.f_val.map(n, "serial")(Z, TH)
-            if s.kind in ("cost", "scalar"):
+            if s.kind in ("cost", "scalar", "robust"):
                 total = ca.sum2(val)
                 f_parts.append(total)
                 term_vals[s.term].append(total)
@@ -318,16 +399,25 @@ class AssembledNLP:
 
     # -- linearisation of selected stage instances (the filter's marginalisation) ---------
     def _res_jac(self, d: _StageDerivs, m: int) -> ca.Function:
-        key = (id(d.stage.fun), m)
-        cache = _RJ_CACHE
-        if key not in cache:
-            fun = d.stage.fun
-            z = ca.SX.sym("z", fun.size1_in(0))
-            th = ca.SX.sym("th", fun.size1_in(1))
-            out = fun(z, th)
-            F = ca.Function(f"{d.stage.name}_rj", [z, th], [out, ca.densify(ca.jacobian(out, z))])
-            cache[key] = F.map(m, "serial") if m > 1 else F
-        return cache[key]
+        F = d.f_rj if d.f_rj is not None else residual_jacobian_function(d.stage)
+        key = (id(F), m)
+        hit = _RJ_MAP.get(key)
+        if hit is None or hit[0] is not F:
+            hit = (F, F.map(m, "serial") if m > 1 else F)
+            _RJ_MAP[key] = hit
+        return hit[1]
+
+    def use_functions(self, funs: dict[int, list[ca.Function]]) -> None:
+        """Replace stage ``i``'s (value, gradient, Hessian[, residual Jacobian]) functions by
+        drop-in equivalents — compiled ones (``gnssmocap.estimator.codegen``) — and
+        re-assemble. Same inputs, outputs and sparsity, so the NLP is unchanged."""
+        import dataclasses
+
+        for i, fs in funs.items():
+            d = self.derivs[i]
+            rj = fs[3] if len(fs) > 3 else d.f_rj
+            self.derivs[i] = dataclasses.replace(d, f_val=fs[0], f_grad=fs[1], f_hess=fs[2], f_rj=rj)
+        self._build()
 
     def linearize(self, x: np.ndarray, p: np.ndarray, select: dict[str, np.ndarray]):
         """Residuals/constraints and their Jacobians for the selected instances of stages.

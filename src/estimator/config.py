@@ -59,6 +59,36 @@ class Terms:
         _choice("terms.mag_heading", self.mag_heading, ON_OFF)
 
 
+LOSSES = ("huber", "cauchy", "none")
+
+
+@dataclass(frozen=True)
+class Robust:
+    """Robust GNSS (issue 9): multipath and urban canyons give fixes tens of metres off.
+
+    loss: on the whitened GNSS residual r (position and velocity), cost ``1/2 rho(|r|^2)``:
+        ``huber`` (smooth "pseudo-Huber": rho(s) = 2 c^2 (sqrt(1 + s/c^2) - 1), quadratic
+        near 0, linear in |r| beyond ~c), ``cauchy`` (rho(s) = c^2 log(1 + s/c^2), redescending),
+        or ``none`` (plain least squares, the thesis). Smoother and filter alike.
+    scale: c, in sigmas of the whitened residual (3: a Gaussian epoch is almost never touched).
+    gate_prob: the filter's chi-square gate: an epoch whose whitened position residual at the
+        window's solution exceeds the chi-square(3) quantile of this probability is rejected
+        (its flag cleared, the window solved again); the smoother lists epochs beyond the same
+        gate as rejected (down-weighted by the loss). 0 switches gating off.
+    """
+
+    loss: str = "huber"
+    scale: float = 3.0
+    gate_prob: float = 0.999
+
+    def __post_init__(self) -> None:
+        _choice("robust.loss", self.loss, LOSSES)
+        if not (self.scale > 0) or self.scale != self.scale or self.scale == float("inf"):
+            raise InputError(f"robust.scale must be a positive number of sigmas, got {self.scale}")
+        if not (0.0 <= self.gate_prob < 1.0):
+            raise InputError(f"robust.gate_prob must be in [0, 1), got {self.gate_prob}")
+
+
 @dataclass(frozen=True)
 class SolverOptions:
     """IPOPT settings. ``ipopt`` passes raw options through (e.g. ``{"mu_strategy": "adaptive"}``)."""
@@ -104,8 +134,11 @@ class EstimatorConfig:
     filter_max_iter: int = 10
     filter_tol: float = 1e-6
     filter_covariance: bool = True
+    #: longest IMU dropout interpolated across (s); a longer one is refused (preprocessing)
+    imu_max_gap_s: float = 0.1
     terms: Terms = field(default_factory=Terms)
     sigmas: Sigmas = field(default_factory=Sigmas)
+    robust: Robust = field(default_factory=Robust)
     solver_options: SolverOptions = field(default_factory=SolverOptions)
 
     def __post_init__(self) -> None:
@@ -113,6 +146,8 @@ class EstimatorConfig:
         _choice("gnss_rule", self.gnss_rule, ("next", "exact"))
         if self.window < 1:
             raise InputError(f"window must be >= 1, got {self.window}")
+        if not (self.imu_max_gap_s > 0):
+            raise InputError(f"imu_max_gap_s must be positive, got {self.imu_max_gap_s}")
         if not (0.5 <= self.rate_hz <= 100):
             raise InputError(f"rate_hz must be within 0.5-100 Hz, got {self.rate_hz}")
 

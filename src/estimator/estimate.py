@@ -55,6 +55,9 @@ class Estimate:
     joint_gap_m: np.ndarray | None = None  # (K,) max over joints of ||c_bio||
     stance: dict[str, np.ndarray] = field(default_factory=dict)
     gnss_k: np.ndarray | None = None  # instants that had a GNSS fix applied
+    gnss_rejected_k: np.ndarray | None = None  # instants whose fix was gated out / down-weighted
+    gnss_rejected_chi2: np.ndarray | None = None  # their chi-square (whitened position residual)
+    imu_gaps: dict[str, np.ndarray] = field(default_factory=dict)  # {sensor: (n,2) s} interpolated IMU gaps
     step_latency_ms: np.ndarray | None = None  # filter only
     covariance: dict[str, np.ndarray] = field(default_factory=dict)  # filter only
     log: list[str] = field(default_factory=list)
@@ -124,16 +127,23 @@ def build_outputs(layout, x: np.ndarray, mounts, sensor_segments, dims, spec) ->
     return sensors, segments, gaps
 
 
-def estimate(session: Session, cfg: EstimatorConfig | None = None, progress: bool = False) -> Estimate:
-    """Estimate a session with the configured solver (smoother or filter)."""
+def estimate(session: Session, cfg: EstimatorConfig | None = None, progress: bool = False, codegen=None) -> Estimate:
+    """Estimate a session with the configured solver (smoother or filter).
+
+    codegen: None (in-process CasADi functions), True (compiled stage functions from the
+    default cache) or a ``CodegenOptions``; the result is the same (issue 6)."""
     cfg = cfg or EstimatorConfig()
     from threadpoolctl import threadpool_limits
 
+    if codegen is True:
+        from gnssmocap.estimator.codegen import CodegenOptions
+
+        codegen = CodegenOptions()
     with threadpool_limits(limits=1):
-        return _estimate(session, cfg, progress)
+        return _estimate(session, cfg, progress, codegen or None)
 
 
-def _estimate(session: Session, cfg: EstimatorConfig, progress: bool) -> Estimate:
+def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=None) -> Estimate:
     from gnssmocap.estimator.preprocess import PreprocessConfig, preprocess
 
     t_start = time.perf_counter()
@@ -146,15 +156,16 @@ def _estimate(session: Session, cfg: EstimatorConfig, progress: bool) -> Estimat
         sigma_hor_min_m=cfg.sigmas.gnss_hor_floor_m,
         sigma_vert_min_m=cfg.sigmas.gnss_vert_floor_m,
         sigma_speed_min_mps=cfg.sigmas.gnss_speed_floor_mps,
+        max_gap_s=cfg.imu_max_gap_s,
     )
     pre = preprocess(session, pcfg)
     dims = BodyDimensions.from_height(session.subject.height_m, session.subject.segment_lengths_m or None)
     if cfg.solver == "filter":
         from gnssmocap.estimator.filter import run_filter
 
-        est = run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress, t_start=t_start)
+        est = run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress, t_start=t_start, codegen=codegen)
     else:
-        est = run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress, t_start=t_start)
+        est = run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress, t_start=t_start, codegen=codegen)
     if session.source_path:
         est.session_path = str(Path(session.source_path).resolve())
         try:
@@ -199,16 +210,27 @@ def initial_priors(pre, spec, cfg, l_S) -> tuple[dict, np.ndarray]:
     return priors, p_root0
 
 
-def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None) -> Estimate:
+def prepare_problem(spec, codegen=None):
+    """``Problem(spec)``, with its stage functions compiled when ``codegen`` is given
+    (``CodegenOptions`` or an exported solver's ``ExportedSolver``); returns (problem, report dict)."""
+    from gnssmocap.estimator.problem import Problem
+
+    problem = Problem(spec)
+    if codegen is None:
+        return problem, {}
+    return problem, codegen.apply(problem)
+
+
+def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
     from gnssmocap.estimator.initial_guess import initial_guess
-    from gnssmocap.estimator.problem import Problem, make_spec
+    from gnssmocap.estimator.problem import make_spec
     from gnssmocap.estimator.solve import _Progress, make_solver, run
 
     t_start = time.perf_counter() if t_start is None else t_start
     has_gnss = pre.gnss is not None and len(pre.gnss.k) > 0
     antenna_segment = session.gnss.antenna_segment if session.gnss is not None else None
     spec = make_spec(sensor_segments, chain, len(pre.t_s), cfg, has_gnss, antenna_segment)
-    problem = Problem(spec)
+    problem, cg_report = prepare_problem(spec, codegen)
     l_S = antenna_lever_arm(session, pre, spec, cfg)
     problem.set_lever_arm(l_S)
     priors, p_root0 = initial_priors(pre, spec, cfg, l_S)
@@ -225,12 +247,66 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         cb.finish()
     stats.build_s = build_s
     stats.wall_s = time.perf_counter() - t_start
-    return make_estimate("smoother", problem.layout, x, spec, pre, cfg, dims, set_name, sensor_segments, stats)
+    if cg_report:
+        stats.extra["codegen"] = cg_report
+    # outliers (issue 9): epochs beyond the chi-square gate at the (robust) solution are
+    # removed and the problem solved once more, warm-started (a few iterations)
+    rej_k, rej_chi = gnss_outliers(problem, x, p, cfg)
+    if len(rej_k):
+        pre.log.append(f"GNSS: {len(rej_k)} epoch(s) beyond the chi-square gate (p = {cfg.robust.gate_prob}) at the "
+                       f"{cfg.robust.loss}-loss solution: rejected, solved again without them")
+        p = problem.parameters(pre, cfg, dims, init_prior=priors, gnss_rejected=set(rej_k.tolist()))
+        x, lam_g, lam_x, stats2 = run(solver, problem.nlp, x, p, lam_g0=lam_g, lam_x0=lam_x)
+        stats2.iterations += stats.iterations
+        stats2.build_s = build_s
+        stats2.extra = {**stats.extra, "first_pass_iterations": stats.iterations, "gnss_rejected": int(len(rej_k))}
+        stats2.t_function_s += stats.t_function_s
+        stats2.t_linear_algebra_s += stats.t_linear_algebra_s
+        stats2.wall_s = time.perf_counter() - t_start
+        stats = stats2
+    return make_estimate("smoother", problem.layout, x, spec, pre, cfg, dims, set_name, sensor_segments, stats,
+                         gnss_rejected_k=rej_k, gnss_rejected_chi2=rej_chi)
+
+
+def gnss_gate(cfg) -> float:
+    """The chi-square(3) gate on the whitened GNSS position residual (inf: gating off)."""
+    if cfg.robust.gate_prob <= 0:
+        return float("inf")
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(cfg.robust.gate_prob, 3))
+
+
+def gnss_chi2(problem, x, p, local: np.ndarray) -> np.ndarray:
+    """|r|^2 of the whitened GNSS position residual at the given window instants."""
+    if not len(local) or not any(s.name == "gnss_position" for s in problem.nlp.stages):
+        return np.zeros(0)
+    out = problem.nlp.linearize(x, p, {"gnss_position": np.asarray(local, dtype=np.int64)})
+    if not out:
+        return np.zeros(0)
+    _, _, val, _ = out[0]
+    return np.sum(val * val, axis=1)
+
+
+def gnss_outliers(problem, x, p, cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Instants whose applied GNSS fix is beyond the gate at the solution x, and their chi2."""
+    gnss = getattr(problem, "_gnss_k_applied", None)
+    if gnss is None or not len(gnss):
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    chi = gnss_chi2(problem, x, p, gnss)
+    if not len(chi):
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    bad = chi > gnss_gate(cfg)
+    return np.asarray(gnss)[bad].astype(np.int64), chi[bad]
 
 
 def make_estimate(solver, layout, x, spec, pre, cfg, dims, set_name, sensor_segments, stats, **extra) -> Estimate:
     """The Estimate of a solution ``x`` of ``layout`` (smoother and filter alike)."""
     sensors, segments, gaps = build_outputs(layout, x, pre.mounts, sensor_segments, dims, spec)
+    gnss_k = None if pre.gnss is None else np.asarray(pre.gnss.k).copy()
+    rej = extra.get("gnss_rejected_k")
+    if gnss_k is not None and rej is not None and len(rej):
+        gnss_k = gnss_k[~np.isin(gnss_k, rej)]
     return Estimate(
         solver=solver,
         t_s=pre.t_s.copy(),
@@ -244,7 +320,10 @@ def make_estimate(solver, layout, x, spec, pre, cfg, dims, set_name, sensor_segm
         sensor_set=set_name,
         joint_gap_m=gaps,
         stance={k: v.copy() for k, v in pre.stance.items()},
-        gnss_k=None if pre.gnss is None else np.asarray(pre.gnss.k).copy(),
+        gnss_k=gnss_k,
+        gnss_rejected_k=extra.pop("gnss_rejected_k", None),
+        gnss_rejected_chi2=extra.pop("gnss_rejected_chi2", None),
+        imu_gaps={k: np.asarray(v).copy() for k, v in getattr(pre, "imu_gaps", {}).items()},
         log=list(pre.log),
         **extra,
     )

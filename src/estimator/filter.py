@@ -120,12 +120,19 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
     Jrows, Arows, rvals = [], [], []
     for st, vi, val, jac in nlp.linearize(x, p, select):
         m, n_out, n_z = jac.shape
+        if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
+            from gnssmocap.estimator.assembly import robust_rho
+
+            c = p[st.par_idx[select[st.name], -1]]
+            _, w = robust_rho(st.loss, np.sum(val * val, axis=1), c)
+            val = val * np.sqrt(w)[:, None]
+            jac = jac * np.sqrt(w)[:, None, None]
         block = np.zeros((m * n_out, len(cols)))
         rows = np.repeat(np.arange(m) * n_out, n_out) + np.tile(np.arange(n_out), m)
         for c in range(n_z):
             block[rows, np.repeat(colpos[vi[:, c]], n_out)] += jac[:, :, c].ravel()
-        (Jrows if st.kind == "cost" else Arows).append(block)
-        if st.kind == "cost":
+        (Jrows if st.kind in ("cost", "robust") else Arows).append(block)
+        if st.kind in ("cost", "robust"):
             rvals.append(val.ravel())
     T = tangent_map(L, x, cols)
     J = np.vstack(Jrows) @ T if Jrows else np.zeros((0, T.shape[1]))
@@ -230,11 +237,12 @@ def _predict(x_last: dict, inc, k: int, T: float) -> dict:
     }
 
 
-def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None) -> Estimate:
+def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
     import dataclasses
 
+    from gnssmocap.estimator.estimate import prepare_problem
     from gnssmocap.estimator.initial_guess import initial_guess
-    from gnssmocap.estimator.problem import Problem, make_spec
+    from gnssmocap.estimator.problem import make_spec
     from gnssmocap.estimator.solve import run
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -252,12 +260,15 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         max_time_s=0.0,
     )
     cache: dict = {}
+    cg_built: dict = {}
 
     def get(n: int, arrival: bool):
         key = (n, arrival)
         if key not in cache:
             spec = make_spec(sensor_segments, chain, n, cfg, has_gnss, antenna_segment, arrival_prior=arrival)
-            prob = Problem(spec)
+            prob, rep = prepare_problem(spec, codegen)
+            for name in rep.get("built", {}):
+                cg_built[name] = rep["built"][name]
             prob.set_lever_arm(antenna_lever_arm(session, pre, spec, cfg))
             cache[key] = (prob, make_solver(prob.nlp, sopt, f"filter_{n}_{int(arrival)}"))
         return cache[key]
@@ -290,6 +301,15 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     x_prev = None
     prev_layout = None
     s_prev = 0
+    # chi-square gating of GNSS epochs (issue 9): checked when an epoch arrives at the newest
+    # instant, against the window's solution with it; a rejected epoch stays out for good
+    from gnssmocap.estimator.estimate import gnss_chi2, gnss_gate
+
+    gate = gnss_gate(cfg)
+    gnss_at = set() if pre.gnss is None else {int(k_) for k_ in pre.gnss.k}
+    rejected: dict[int, float] = {}
+    deadline = t_start + cfg.solver_options.max_time_s if cfg.solver_options.max_time_s > 0 else None
+    stopped_at = None
     t_loop = time.perf_counter()
     last_print = 0.0
     total_iter = 0
@@ -301,7 +321,11 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         n = k - s + 1
         use_arrival = s > 0
         prob, solver = get(n, use_arrival)
-        p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None)
+        if deadline is not None and time.perf_counter() > deadline:
+            stopped_at = k
+            break
+        p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None,
+                            gnss_rejected=rejected)
         # warm start
         if x_prev is None:
             x0 = x0_full
@@ -318,6 +342,15 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 states[sn]["ba"] = d["ba"]
             x0 = prob.layout.pack(states)
         x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p)
+        if gate < np.inf and k in gnss_at:
+            chi = gnss_chi2(prob, x, p, np.array([n - 1]))
+            if len(chi) and chi[0] > gate:
+                rejected[k] = float(chi[0])
+                p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None,
+                                    gnss_rejected=rejected)
+                it0 = stats.iterations
+                x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p)
+                stats.iterations += it0
         ok = stats.converged or (stats.status == "Maximum_Iterations_Exceeded" and stats.max_violation < 1e-6)
         if not ok:
             n_bad += 1
@@ -361,8 +394,22 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     if progress:
         print(file=sys.stderr)
     # outputs
+    import copy
+
     from gnssmocap.estimator.layout import Layout
 
+    if stopped_at is not None:  # --max-time: the instants estimated so far, marked not converged
+        K1 = max(int(stopped_at), 1)
+        pre = copy.copy(pre)
+        pre.t_s = pre.t_s[:K1]
+        pre.stance = {k_: v[:K1] for k_, v in pre.stance.items()}
+        pre.log = list(pre.log) + [f"filter: stopped by the time limit ({cfg.solver_options.max_time_s:g} s) after "
+                                   f"{K1} of {len(latency)} instants"]
+        est = {sn: {f: v[:K1] for f, v in d.items()} for sn, d in est.items()}
+        latency, iters = latency[:K1], iters[:K1]
+        cov_p, cov_h = cov_p[:K1], cov_h[:K1]
+        n_bad += 1
+        worst_status = "Maximum_WallTime_Exceeded"
     lay = Layout(sensors, K1)
     states = {sn: {**est[sn], "ba": ba_out[sn]} for sn in sensors}
     x_all = lay.pack(states)
@@ -383,8 +430,17 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         build_s=build_s,
         extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad, "median_iterations": float(np.median(iters))},
     )
-    return make_estimate(
+    if codegen is not None:
+        stats.extra["codegen"] = {"built": cg_built, "problems": len(cache)}
+    if rejected:
+        pre.log.append(f"GNSS: {len(rejected)} epoch(s) rejected by the chi-square gate (p = {cfg.robust.gate_prob})")
+    rk = np.array(sorted(rejected), dtype=np.int64)
+    out = make_estimate(
         "filter", lay, x_all, spec_all, pre, cfg, dims, set_name, sensor_segments, stats,
         step_latency_ms=latency,
         covariance={"pelvis_p_L": cov_p, "pelvis_heading_var_rad2": cov_h} if covariance else {},
+        gnss_rejected_k=rk, gnss_rejected_chi2=np.array([rejected[k_] for k_ in rk]),
     )
+    if out.gnss_k is not None:
+        out.gnss_k = out.gnss_k[out.gnss_k < K1]
+    return out

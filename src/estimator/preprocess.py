@@ -87,7 +87,10 @@ class PreprocessConfig:
     min_still_s, max_still_s: the still interval's minimum length and averaging cap (s);
     still_margin_s: distance kept from motion on either side of a still run (s).
     max_gap_factor: a gap between IMU samples longer than this many median sample periods
-        is reported in the log (the increments interpolate across it).
+        is reported in the log (the increments interpolate across it) and flagged.
+    max_gap_s: a longer gap (a dropout, not a few lost packets) inside the processed span is
+        refused with an error naming the stream and the time: crop the session around it
+        (``t_start_s`` / ``t_end_s``) or split the recording. Default 0.1 s (one step at 10 Hz).
     """
 
     rate_hz: float = 10.0
@@ -112,6 +115,7 @@ class PreprocessConfig:
     max_still_s: float = STILL_MAX_DURATION_S
     still_margin_s: float = STILL_MARGIN_S
     max_gap_factor: float = 5.0
+    max_gap_s: float = 0.1
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -119,7 +123,7 @@ class PreprocessConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
                 raise InputError(f"must be a positive number, got {v!r}", field=f"preprocess.{name}")
 
-        for name in ("rate_hz", "sigma_hor_min_m", "sigma_vert_min_m", "sigma_speed_min_mps", "min_still_s", "max_still_s", "max_gap_factor"):
+        for name in ("rate_hz", "sigma_hor_min_m", "sigma_vert_min_m", "sigma_speed_min_mps", "min_still_s", "max_still_s", "max_gap_factor", "max_gap_s"):
             positive(name)
         if self.max_still_s < self.min_still_s:
             raise InputError(f"max_still_s {self.max_still_s} < min_still_s {self.min_still_s}", field="preprocess.max_still_s")
@@ -201,6 +205,7 @@ class Preprocessed:
     segments: dict[str, str] = field(default_factory=dict)
     antenna_segment: str | None = None
     antenna_lever_arm_B_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    imu_gaps: dict = field(default_factory=dict)  # {sensor: (n, 2) [start, end] s of interpolated gaps}
     stance_source: dict[str, str] = field(default_factory=dict)
     mounts_source: str = "given"
     config: PreprocessConfig | None = None
@@ -249,12 +254,27 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
     t_s = _grid(t_lo, t_hi, cfg.rate_hz, file)
     T_s = 1.0 / cfg.rate_hz
     _note(log, f"grid: {len(t_s)} instants at {cfg.rate_hz:g} Hz over [{t_s[0]:.3f}, {t_s[-1]:.3f}] s, sensors {list(sensors)}")
+    imu_gaps: dict[str, np.ndarray] = {}
     for n, s in streams.items():
-        dts = np.diff(np.asarray(s.t_s, float))
+        ts = np.asarray(s.t_s, float) + offsets.get(n, 0.0)
+        dts = np.diff(ts)
         med = float(np.median(dts))
         big = dts > cfg.max_gap_factor * med
+        # only gaps that overlap the processed span matter
+        big &= (ts[1:] > t_s[0]) & (ts[:-1] < t_s[-1])
         if np.any(big):
-            _note(log, f"imu {n}: {int(np.sum(big))} sample gap(s) longer than {cfg.max_gap_factor:g} periods (longest {dts.max():.3f} s); interpolated across", warn=True)
+            worst = int(np.argmax(np.where(big, dts, 0.0)))
+            if dts[worst] > cfg.max_gap_s:
+                raise InputError(
+                    f"imu {n}: no samples for {dts[worst]:.3f} s from t = {ts[worst]:.3f} s (longest gap accepted "
+                    f"{cfg.max_gap_s:g} s, imu_max_gap_s); crop the session around it or split the recording",
+                    file=file, field=f"/imu/{n}/t_s")
+            imu_gaps[n] = np.column_stack([ts[:-1][big], ts[1:][big]])
+            _note(log, f"imu {n}: {int(np.sum(big))} sample gap(s) longer than {cfg.max_gap_factor:g} periods "
+                  f"(longest {dts[big].max():.3f} s); interpolated across and flagged", warn=True)
+        fl = getattr(s, "flags", None)
+        if fl is not None and np.any(np.asarray(fl) != 0):
+            _note(log, f"imu {n}: {int(np.count_nonzero(fl))} sample(s) flagged as repaired by the importer")
 
     # 2. still interval
     try:
@@ -409,4 +429,5 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
         stance_source=stance_source,
         mounts_source=mounts_source,
         config=cfg,
+        imu_gaps=imu_gaps,
     )

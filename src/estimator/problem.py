@@ -51,6 +51,7 @@ class ProblemSpec:
     position_prior_sensors: tuple[str, ...] = ()
     hessian: str = "exact"
     arrival_prior: bool = False  # the filter's Gaussian prior on the first state
+    gnss_loss: str = "none"  # robust loss on the GNSS residuals (config.Robust)
 
     def key(self) -> str:
         """A stable text of the structure (hashed by the code-generation cache)."""
@@ -70,6 +71,7 @@ class ProblemSpec:
             "pp": self.position_prior_sensors,
             "hessian": self.hessian,
             "arrival": self.arrival_prior,
+            "gnss_loss": self.gnss_loss,
         }
         return json.dumps(d, sort_keys=True, default=str)
 
@@ -129,6 +131,7 @@ def make_spec(
         position_prior_sensors=pp,
         hessian=cfg.solver_options.hessian,
         arrival_prior=arrival_prior,
+        gnss_loss=cfg.robust.loss,
     )
 
 
@@ -243,6 +246,20 @@ def _sensor_leg_length_fun() -> ca.Function:
     return ca.Function("leg_length_via_sensors", [z, th], [leg(pP, qP, th[14:17], pF, th[17])])
 
 
+def _with_scale_param(fun: ca.Function) -> ca.Function:
+    """``(z, [theta, c]) -> r(z, theta)``: a stage residual whose theta has one more entry, the
+    robust loss scale c (used by the assembly's robust stage kind, ``assembly._robust_rho``)."""
+    key = ("scale", id(fun))
+    hit = _FUN_CACHE.get(key)
+    if hit is not None and hit[0] is fun:
+        return hit[1]
+    z = ca.SX.sym("z", fun.size1_in(0))
+    th = ca.SX.sym("th", fun.size1_in(1) + 1)
+    f = ca.Function(fun.name(), [z, th], [fun(z, th[: fun.size1_in(1)])])
+    _FUN_CACHE[key] = (fun, f)
+    return f
+
+
 def tangent_dim(n_sensors: int) -> int:
     """Dimension of the arrival prior's error vector: per sensor dp, dv, dq (3), dbw; then dba."""
     return 15 * n_sensors
@@ -280,10 +297,20 @@ class Problem:
         self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian)
 
     # -- structure -------------------------------------------------------------------------
-    def _add(self, name: str, term: str, kind: str, fun: ca.Function, var_idx, width: int, lbg=None, ubg=None):
+    def _add(self, name: str, term: str, kind: str, fun: ca.Function, var_idx, width: int, lbg=None, ubg=None, loss=None):
         var_idx = np.asarray(var_idx, dtype=np.int64)
         par_idx = self.params.add(name, var_idx.shape[0], width)
-        self.stages.append(Stage(name, term, kind, fun, var_idx, par_idx, lbg, ubg))
+        self.stages.append(Stage(name, term, kind, fun, var_idx, par_idx, lbg, ubg, loss=loss))
+
+    def _add_gnss(self, name: str, fun: ca.Function, z) -> None:
+        """A GNSS stage: plain least squares, or a robust stage whose theta carries the
+        loss scale as one more (last) entry."""
+        loss = self.spec.gnss_loss
+        if loss == "none":
+            self._add(name, name, "cost", fun, z, fun.size1_in(1))
+            return
+        f = _with_scale_param(fun)
+        self._add(name, name, "robust", f, z, f.size1_in(1), loss=loss)
 
     def _build_stages(self) -> None:
         sp, L, t = self.spec, self.layout, self.spec.terms
@@ -311,7 +338,7 @@ class Problem:
             ns = len(S)
             f = _arrival_fun(ns)
             z = np.concatenate([L.step_idx(0), np.concatenate([L.idx(s_, "ba") for s_ in S])])[None, :]
-            self._add("arrival", "arrival", "scalar", f, z, f.size1_in(1))
+            self._add("arrival", "arrival", "quadratic", f, z, f.size1_in(1))
         if t.acc_bias_prior and not sp.arrival_prior:
             f = _wrap_model("acc_bias_prior", "acc_bias_prior", ("ba",), ("ba_prior", "sig",))
             self._add("acc_bias_prior", "acc_bias", "cost", f, np.vstack([L.idx(s, "ba") for s in S]), 4)
@@ -358,12 +385,12 @@ class Problem:
             f = _wrap_model("gnss_position", "gnss_position", ("p_S", "v_S", "q_LS", "bw"),
                             ("omega_meas", "l_S", "dt", "y", "sig_hor", "sig_vert"), flag=True)
             z = np.hstack([L.idx(a, "p"), L.idx(a, "v"), L.idx(a, "q"), L.idx(a, "bw")])
-            self._add("gnss_position", "gnss_position", "cost", f, z, f.size1_in(1))
+            self._add_gnss("gnss_position", f, z)
         if a is not None and t.gnss_velocity:
             f = _wrap_model("gnss_velocity", "gnss_velocity", ("v_S", "q_LS", "bw"),
                             ("omega_meas", "l_S", "y_v", "sig_speed"), flag=True)
             z = np.hstack([L.idx(a, "v"), L.idx(a, "q"), L.idx(a, "bw")])
-            self._add("gnss_velocity", "gnss_velocity", "cost", f, z, f.size1_in(1))
+            self._add_gnss("gnss_velocity", f, z)
 
     # -- parameters ------------------------------------------------------------------------
     def parameters(
@@ -374,9 +401,11 @@ class Problem:
         k0: int = 0,
         init_prior: dict | None = None,
         arrival: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        gnss_rejected=None,
     ) -> np.ndarray:
         """Fill the parameter vector from preprocessed data for instants k0 .. k0+n_inst-1.
 
+        ``gnss_rejected``: instants whose GNSS epoch is gated out (the filter's chi-square gate).
         ``init_prior``: ``{"p": {sensor: (p (3,), sig (3,))}, "q": {sensor: (q (4,), sig (3,))}}``
         for the initialisation priors (default: from the preprocessing).
         """
@@ -467,10 +496,10 @@ class Problem:
                 rows.append(np.column_stack([np.full(n, sig.zero_velocity_mps), flag]))
             P.set("contacts", np.vstack(rows))
         if "gnss_position" in P.names() or "gnss_velocity" in P.names():
-            self._fill_gnss(pre, cfg, ks, sig)
+            self._fill_gnss(pre, cfg, ks, sig, gnss_rejected)
         return P.values.copy()
 
-    def _fill_gnss(self, pre, cfg, ks, sig) -> None:
+    def _fill_gnss(self, pre, cfg, ks, sig, rejected=None) -> None:
         P, sp = self.params, self.spec
         n = len(ks)
         a = sp.antenna_sensor
@@ -498,13 +527,21 @@ class Problem:
             vel_flag[li[vv]] = 1.0
             yv[li[vv]] = g.v_L[m][vv]
             ss[li] = g.sigma_speed_mps[m]
+        if rejected is not None and len(rejected):
+            loc = np.asarray(sorted(rejected), dtype=np.int64) - ks[0]
+            loc = loc[(loc >= 0) & (loc < n)]
+            pos_flag[loc] = 0.0
+            vel_flag[loc] = 0.0
+        self._gnss_k_applied = np.nonzero(pos_flag)[0]  # window instants with a fix applied
         ll = np.broadcast_to(l_S, (n, 3))
+        extra = [] if sp.gnss_loss == "none" else [np.full(n, cfg.robust.scale)]
         if "gnss_position" in P.names():
-            P.set("gnss_position", np.column_stack([om, ll, dt, y, sh, sv, pos_flag]))
+            P.set("gnss_position", np.column_stack([om, ll, dt, y, sh, sv, pos_flag, *extra]))
         if "gnss_velocity" in P.names():
-            P.set("gnss_velocity", np.column_stack([om, ll, yv, ss, vel_flag]))
+            P.set("gnss_velocity", np.column_stack([om, ll, yv, ss, vel_flag, *extra]))
 
     _lever_S = np.zeros(3)
+    _gnss_k_applied = np.zeros(0, dtype=np.int64)
 
     def set_lever_arm(self, l_S: np.ndarray) -> None:
         self._lever_S = np.asarray(l_S, dtype=float)

@@ -141,6 +141,10 @@ def make_solver(nlp, options, name: str = "gnssmocap", callback=None) -> ca.Func
     opts.update({f"ipopt.{k}": v for k, v in ipopt.items()})
     opts["print_time"] = False
     opts["error_on_fail"] = False
+    # parameter sensitivities are never used; computing them would differentiate the
+    # assembled graph (impossible through compiled stage functions, wasteful otherwise)
+    opts["calc_lam_p"] = False
+    opts["no_nlp_grad"] = True
     if callback is not None:
         opts["iteration_callback"] = callback
     return ca.nlpsol(name, "ipopt", nlp.nlp, opts)

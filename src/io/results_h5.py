@@ -17,6 +17,7 @@ frame L whose geodetic origin is ``/reference``):
                             t_function_s, t_linear_algebra_s, cost, max_violation, n_x, n_g
     /solver/cost_by_term    attrs: term -> cost (1/2 sum of squared whitened residuals)
     /diagnostics/           joint_gap_m (K,) m; stance/<sensor> (K,) uint8; gnss_k (M,) int64;
+                            gnss_intervals_s (n,2); gnss_rejected_k, gnss_rejected_chi2;
                             step_latency_ms (K,) (filter); log (string lines)
     /covariance/            (filter) pelvis_p_L (K,3,3) m^2, heading_var (K,) rad^2
 """
@@ -107,6 +108,15 @@ def _write(h5: h5py.File, est) -> None:
         _ds(stg, k, np.asarray(v, dtype=np.uint8))
     if est.gnss_k is not None:
         _ds(dg, "gnss_k", np.asarray(est.gnss_k, dtype=np.int64))
+        _ds(dg, "gnss_intervals_s", gnss_intervals(est.t_s, est.gnss_k), "s")
+    if est.gnss_rejected_k is not None:
+        _ds(dg, "gnss_rejected_k", np.asarray(est.gnss_rejected_k, dtype=np.int64))
+        _ds(dg, "gnss_rejected_chi2", np.asarray(est.gnss_rejected_chi2 if est.gnss_rejected_chi2 is not None
+                                                 else np.zeros(len(est.gnss_rejected_k)), dtype=float))
+    if getattr(est, "imu_gaps", None):
+        ig = dg.create_group("imu_gaps_s")
+        for k, v in est.imu_gaps.items():
+            _ds(ig, k, np.asarray(v, dtype=float).reshape(-1, 2), "s")
     if est.step_latency_ms is not None:
         _ds(dg, "step_latency_ms", est.step_latency_ms, "ms")
     dg.create_dataset("log", data=np.array(est.log or [], dtype=h5py.string_dtype()))
@@ -139,9 +149,29 @@ class Result:
     joint_gap_m: np.ndarray | None
     stance: dict[str, np.ndarray]
     gnss_k: np.ndarray | None
+    gnss_rejected_k: np.ndarray | None
+    gnss_intervals_s: np.ndarray | None
     step_latency_ms: np.ndarray | None
     covariance: dict[str, np.ndarray]
     log: list[str]
+
+
+#: a gap between applied GNSS fixes longer than this ends an interval "with GNSS"
+GNSS_INTERVAL_GAP_S = 2.0
+
+
+def gnss_intervals(t_s: np.ndarray, gnss_k: np.ndarray, max_gap_s: float = GNSS_INTERVAL_GAP_S) -> np.ndarray:
+    """(n, 2) [start, end] session times of the stretches with GNSS: runs of applied fixes
+    no more than ``max_gap_s`` apart."""
+    k = np.unique(np.asarray(gnss_k, dtype=np.int64))
+    k = k[(k >= 0) & (k < len(t_s))]
+    if not len(k):
+        return np.zeros((0, 2))
+    t = np.asarray(t_s)[k]
+    breaks = np.nonzero(np.diff(t) > max_gap_s)[0]
+    starts = np.r_[t[0], t[breaks + 1]]
+    ends = np.r_[t[breaks], t[-1]]
+    return np.column_stack([starts, ends])
 
 
 def read_result(path: str | os.PathLike) -> Result:
@@ -191,6 +221,8 @@ def read_result(path: str | os.PathLike) -> Result:
             gap = dg["joint_gap_m"][()] if "joint_gap_m" in dg else None
             stance = {k: v[()].astype(bool) for k, v in dg["stance"].items()} if "stance" in dg else {}
             gnss_k = dg["gnss_k"][()] if "gnss_k" in dg else None
+            gnss_rej = dg["gnss_rejected_k"][()] if "gnss_rejected_k" in dg else None
+            gnss_iv = dg["gnss_intervals_s"][()] if "gnss_intervals_s" in dg else None
             lat = dg["step_latency_ms"][()] if "step_latency_ms" in dg else None
             log = [s.decode() if isinstance(s, bytes) else str(s) for s in dg["log"][()]] if "log" in dg else []
             cov = {k: v[()] for k, v in h5["covariance"].items()} if "covariance" in h5 else {}
@@ -214,6 +246,8 @@ def read_result(path: str | os.PathLike) -> Result:
                 joint_gap_m=gap,
                 stance=stance,
                 gnss_k=gnss_k,
+                gnss_rejected_k=gnss_rej,
+                gnss_intervals_s=gnss_iv,
                 step_latency_ms=lat,
                 covariance=cov,
                 log=log,

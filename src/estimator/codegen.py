@@ -1,0 +1,244 @@
+"""Generated C code for the stage functions (issue 6), compiled once and cached.
+
+What a prototype showed: C generated for the whole-horizon NLP does not scale (499 MB of C at
+N = 800 that gcc did not finish). The NLP here is already assembled from small per-stage
+functions (``gnssmocap.estimator.assembly``): for each stage, the value, the value and
+gradient/Jacobian nonzeros, the Hessian(-of-Lagrangian) nonzeros and the residual Jacobian
+used by the filter's marginalisation. Those few functions are what is generated: C whose size
+depends on the terms and the sensor set, never on the horizon. gcc builds one shared library
+per stage; ``casadi.external`` loads them, and the assembled NLP maps them over the horizon
+exactly as it maps the in-process SX functions.
+
+Cache. A stage library is keyed by the SHA-256 of: the serialised CasADi expression graphs of
+its functions (which encode the term, its mode, the sensor set's placement, the Hessian mode —
+anything that changes the code), the CasADi version, the compiler's version and the flags.
+A changed structure therefore rebuilds exactly the stages whose code changed; an unchanged one
+is loaded (``dlopen``) in milliseconds. The horizon or window length is deliberately *not* part
+of a stage key, because the generated code does not depend on it: the filter's windows of every
+length and the smoother share one set of libraries. (The exported solver of
+``gnssmocap export-solver`` is keyed by the whole structure, window length included.)
+
+Location: ``$GNSSMOCAP_CACHE`` or ``~/.cache/gnssmocap``, subfolder ``codegen/``; each entry
+``<key>/`` holds the C source, the library and ``meta.json``. Entries are written to a
+temporary folder and renamed, so concurrent runs never load a half-written library.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+
+from gnssmocap.errors import InputError
+
+#: -O1: on the dynamics Hessian (4,800 SX instructions) -O2 compiled 2.3x slower for 4 %
+#: faster code (benchmarks/codegen.py measures both)
+DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def default_cache_dir() -> Path:
+    root = os.environ.get("GNSSMOCAP_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "gnssmocap") / "codegen"
+
+
+@dataclass(frozen=True)
+class CodegenOptions:
+    """Where and how generated code is built.
+
+    cache_dir: folder of the cache (default ``default_cache_dir()``).
+    compiler: C compiler (default ``$CC`` or ``gcc``). flags: compiler flags.
+    jobs: compiler processes in parallel when several stages need building.
+    """
+
+    cache_dir: Path | None = None
+    compiler: str | None = None
+    flags: tuple[str, ...] = DEFAULT_FLAGS
+    jobs: int = 2
+
+    def resolved_cache(self) -> Path:
+        return Path(self.cache_dir) if self.cache_dir is not None else default_cache_dir()
+
+    def resolved_compiler(self) -> str:
+        return self.compiler or os.environ.get("CC", "gcc")
+
+    def apply(self, problem) -> dict:
+        """Compile (or load) the stage functions of a ``Problem``; the report as a dict."""
+        return compile_nlp(problem.nlp, self).as_dict()
+
+
+@dataclass
+class CodegenReport:
+    """What one ``compile_nlp`` did: stages built (with gcc time) and stages loaded from cache."""
+
+    built: dict[str, float] = field(default_factory=dict)  # stage -> compile seconds
+    loaded: list[str] = field(default_factory=list)
+    generate_s: float = 0.0
+    compile_s: float = 0.0
+    load_s: float = 0.0
+    c_bytes: int = 0
+    keys: dict[str, str] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_COMPILER_VERSION: dict[str, str] = {}
+_LOADED: dict[str, list] = {}
+
+
+def compiler_version(compiler: str) -> str:
+    if compiler not in _COMPILER_VERSION:
+        exe = shutil.which(compiler)
+        if exe is None:
+            raise InputError(f"--codegen needs a C compiler: {compiler!r} is not on PATH (set CC)")
+        out = subprocess.run([exe, "--version"], capture_output=True, text=True, check=False)
+        _COMPILER_VERSION[compiler] = (out.stdout.splitlines() or [compiler])[0]
+    return _COMPILER_VERSION[compiler]
+
+
+def stage_functions(d) -> list[ca.Function]:
+    """The functions of one stage that are generated (see the module docstring)."""
+    from gnssmocap.estimator.assembly import residual_jacobian_function
+
+    funs = [d.f_val, d.f_grad, d.f_hess]
+    if d.stage.kind in ("cost", "robust", "constraint"):
+        funs.append(residual_jacobian_function(d.stage))
+    return funs
+
+
+def stage_key(funs: list[ca.Function], opts: CodegenOptions) -> str:
+    h = hashlib.sha256()
+    h.update(f"casadi {ca.__version__}\n".encode())
+    comp = opts.resolved_compiler()
+    h.update(f"{comp} {compiler_version(comp)} {' '.join(opts.flags)}\n".encode())
+    for f in funs:
+        h.update(f.name().encode())
+        h.update(f.serialize().encode())
+    return h.hexdigest()[:24]
+
+
+def _lib_name(key: str) -> str:
+    return f"libgm_{key}.so"
+
+
+def generate_c(funs: list[ca.Function], directory: Path, name: str, with_header: bool = True) -> Path:
+    """Write ``name.c`` (and ``name.h``) with the given functions; returns the C file."""
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": with_header, "casadi_real": "double", "casadi_int": "long long int"})
+    for f in funs:
+        cg.add(f)
+    directory.mkdir(parents=True, exist_ok=True)
+    cg.generate(str(directory) + os.sep)
+    return directory / f"{name}.c"
+
+
+def compile_c(sources: list[Path], out: Path, opts: CodegenOptions, extra: tuple[str, ...] = ()) -> float:
+    """gcc the sources into a shared library; returns the wall time. Raises EstimateFailed on
+    a compiler error (with its first lines)."""
+    from gnssmocap.errors import EstimateFailed
+
+    comp = opts.resolved_compiler()
+    cmd = [comp, *opts.flags, *map(str, sources), "-o", str(out), "-lm", *extra]
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        first = "; ".join(res.stderr.strip().splitlines()[:3])
+        raise EstimateFailed(f"compiling generated code failed ({' '.join(cmd)}): {first}")
+    return time.perf_counter() - t0
+
+
+def _build_entry(funs: list[ca.Function], key: str, cache: Path, opts: CodegenOptions, stage: str) -> tuple[float, int]:
+    """Generate + compile one stage into ``cache/key`` atomically; returns (gcc s, C bytes)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=cache))
+    try:
+        c_file = generate_c(funs, tmp, "stage", with_header=False)
+        nbytes = c_file.stat().st_size
+        dt = compile_c([c_file], tmp / _lib_name(key), opts)
+        meta = {
+            "stage": stage,
+            "functions": [f.name() for f in funs],
+            "casadi": ca.__version__,
+            "compiler": f"{opts.resolved_compiler()} ({compiler_version(opts.resolved_compiler())})",
+            "flags": list(opts.flags),
+            "c_bytes": nbytes,
+            "compile_s": round(dt, 3),
+        }
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+        final = cache / key
+        try:
+            os.rename(tmp, final)
+        except OSError:  # another process finished the same entry first: use theirs
+            shutil.rmtree(tmp, ignore_errors=True)
+        return dt, nbytes
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def compile_nlp(nlp, opts: CodegenOptions | None = None) -> CodegenReport:
+    """Replace the in-process stage functions of an ``AssembledNLP`` by compiled ones
+    (building what the cache lacks) and re-assemble it. Returns what was done."""
+    opts = opts or CodegenOptions()
+    cache = opts.resolved_cache()
+    rep = CodegenReport()
+    t0 = time.perf_counter()
+    todo = []
+    plan = []
+    for i, d in enumerate(nlp.derivs):
+        if d.stage.kind == "quadratic":
+            continue  # assembled directly from parameters, nothing to generate
+        funs = stage_functions(d)
+        key = stage_key(funs, opts)
+        rep.keys[d.stage.name] = key
+        plan.append((i, funs, key))
+        if not (cache / key / _lib_name(key)).exists():
+            todo.append((funs, key, d.stage.name))
+    rep.generate_s = time.perf_counter() - t0
+    if todo:
+        t1 = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=max(1, opts.jobs)) as pool:
+            results = list(pool.map(lambda a: _build_entry(a[0], a[1], cache, opts, a[2]), todo))
+        for (_, _, name), (dt, nbytes) in zip(todo, results):
+            rep.built[name] = dt
+            rep.c_bytes += nbytes
+        rep.compile_s = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    externals = {}
+    for i, funs, key in plan:
+        lib = cache / key / _lib_name(key)
+        hit = _LOADED.get(str(lib))
+        if hit is None:  # one set of loaded functions per library and process
+            hit = _LOADED[str(lib)] = [ca.external(f.name(), str(lib)) for f in funs]
+        externals[i] = hit
+        if nlp.derivs[i].stage.name not in rep.built:
+            rep.loaded.append(nlp.derivs[i].stage.name)
+    nlp.use_functions(externals)
+    rep.load_s = time.perf_counter() - t2
+    return rep
+
+
+def load_from_directory(nlp, directory: Path, library: Path) -> None:
+    """Use the stage functions of an exported solver's library (``gnssmocap export-solver``)."""
+    externals = {}
+    for i, d in enumerate(nlp.derivs):
+        if d.stage.kind == "quadratic":
+            continue
+        funs = stage_functions(d)
+        externals[i] = [ca.external(_exported_name(d.stage.name, f.name()), str(library)) for f in funs]
+    nlp.use_functions(externals)
+
+
+def _exported_name(stage: str, fname: str) -> str:
+    """Function names in an exported library: ``gm_<stage>__<role>`` (unique per library)."""
+    role = fname[len(stage) + 1 :] if fname.startswith(stage + "_") else fname
+    return f"gm_{stage}__{role}"
