@@ -121,7 +121,7 @@ def test_exported_c_example_reproduces_the_python_objective_gradient_and_constra
     st = m["structure"]
     cfg = EstimatorConfig.from_dict(m["config"])
     prob = Problem(make_spec(st["sensors"], st["chain"], m["problem_bin"]["n_inst"], cfg, st["has_gnss"],
-                             st["antenna_segment"], arrival_prior=True))
+                             st["antenna_segment"], arrival_prior=True, robust_irls=True))
     nlp = prob.nlp
     assert (nlp.n_x, nlp.n_p, nlp.n_g) == (m["n_x"], m["n_p"], m["n_g"])
     rng = np.random.default_rng(3)

@@ -17,7 +17,9 @@ def short(tmp_path_factory):
 
 
 def test_window_as_long_as_the_recording_reproduces_the_smoother(short):
-    sm = api.estimate(short, api.EstimatorConfig())
+    # both converged tightly (with the robust terms' IRLS Hessian the default tolerance leaves
+    # ~1e-4 m between two solutions of the same problem)
+    sm = api.estimate(short, api.EstimatorConfig(solver_options=api.SolverOptions(tol=1e-10, acceptable_tol=1e-10)))
     K = len(sm.t_s)
     cfg = api.EstimatorConfig(solver="filter", window=K - 1, filter_max_iter=200, filter_tol=1e-8)
     fi = api.estimate(short, cfg)

@@ -33,7 +33,9 @@ def register(sub) -> None:
     p.add_argument("--config", metavar="FILE.toml", help="configuration file (see README: Configuration)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one configuration value, e.g. --set terms.hinge=off --set solver_options.max_iter=50")
-    p.add_argument("--max-time", type=float, metavar="S", help="stop the solver after S seconds of wall time")
+    p.add_argument("--max-time", type=float, metavar="S",
+                   help="bound the run to S seconds of wall time (smoother: IPOPT stops; filter: stepping stops and the "
+                   "instants so far are written); the result is then marked not converged (exit 1)")
     p.add_argument("--force", action="store_true", help="overwrite an existing result file")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)

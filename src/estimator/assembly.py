@@ -70,15 +70,18 @@ class Stage:
     par_idx: np.ndarray
     lbg: np.ndarray | None = None
     ubg: np.ndarray | None = None
-    loss: str | None = None  # robust stages: "huber" | "cauchy" (scale = last theta entry)
+    loss: str | None = None  # robust stages: "huber" | "cauchy", "+irls" for the IRLS Hessian (scale = last theta entry)
 
     def __post_init__(self) -> None:
         self.var_idx = np.asarray(self.var_idx, dtype=np.int64).reshape(len(self.var_idx), -1)
         self.par_idx = np.asarray(self.par_idx, dtype=np.int64).reshape(len(self.var_idx), -1)
         if self.kind not in KINDS:
             raise ValueError(f"stage {self.name}: kind must be one of {', '.join(KINDS)}")
-        if (self.kind == "robust") != (self.loss is not None) or (self.loss is not None and self.loss not in LOSSES):
-            raise ValueError(f"stage {self.name}: a robust stage needs a loss in {LOSSES} (and only a robust stage)")
+        base, _, variant = (self.loss or "").partition("+")
+        if (self.kind == "robust") != (self.loss is not None) or (
+            self.loss is not None and (base not in LOSSES or variant not in ("", "irls"))
+        ):
+            raise ValueError(f"stage {self.name}: a robust stage needs a loss in {LOSSES} [+irls] (and only a robust stage)")
         n_z = self.fun.size1_in(0)
         n_t = self.fun.size1_in(1)
         if self.var_idx.shape[1] != n_z or self.par_idx.shape[1] != n_t:
@@ -204,12 +207,20 @@ def _derive_uncached(stage: Stage, hessian: str) -> _StageDerivs:
             grad = ca.gradient(f, z)
             H = ca.hessian(f, z)[0]
         elif stage.kind == "robust":
-            rho, drho = robust_rho(stage.loss, ca.sumsqr(out), th[th.numel() - 1])
+            loss, _, variant = stage.loss.partition("+")
+            rho, drho = robust_rho(loss, ca.sumsqr(out), th[th.numel() - 1])
             f = 0.5 * rho
             J = ca.jacobian(out, z)
             grad = drho * ca.mtimes(J.T, out)
-            # exact, or Gauss-Newton with the IRLS weight rho'(s) (positive semi-definite)
-            H = ca.hessian(f, z)[0] if hessian == "exact" else drho * ca.mtimes(J.T, J)
+            if variant == "irls":
+                # the IRLS weight rho'(s) times the least-squares Hessian, without the rho''
+                # term (negative beyond the scale): the filter's 10-iteration windows failed to
+                # converge with it after a false zero-velocity update. The gradient is exact, so
+                # the solution is the same; only the Newton steps differ.
+                H_ls = ca.hessian(0.5 * ca.sumsqr(out), z)[0] if hessian == "exact" else ca.mtimes(J.T, J)
+                H = drho * H_ls
+            else:
+                H = ca.hessian(f, z)[0] if hessian == "exact" else drho * ca.mtimes(J.T, J)
         else:
             f = 0.5 * ca.sumsqr(out)
             J = ca.jacobian(out, z)

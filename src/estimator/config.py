@@ -71,20 +71,33 @@ class Robust:
         near 0, linear in |r| beyond ~c), ``cauchy`` (rho(s) = c^2 log(1 + s/c^2), redescending),
         or ``none`` (plain least squares, the thesis). Smoother and filter alike.
     scale: c, in sigmas of the whitened residual (3: a Gaussian epoch is almost never touched).
-    gate_prob: the filter's chi-square gate: an epoch whose whitened position residual at the
-        window's solution exceeds the chi-square(3) quantile of this probability is rejected
-        (its flag cleared, the window solved again); the smoother lists epochs beyond the same
-        gate as rejected (down-weighted by the loss). 0 switches gating off.
+    gate_prob: chi-square(3) gate of this probability. Filter: a new fix whose innovation at
+        the prediction (whitened, against I + W P W with the pelvis position covariance P) is
+        beyond it is rejected before the window is solved. Smoother: epochs beyond it at the
+        robust solution are rejected and the problem solved again. 0 switches gating off.
+    contacts: the same loss on the zero-velocity residuals, so that a stance flagged while the
+        foot moves (a detector error, e.g. pedalling) pulls with bounded force instead of 100
+        sigmas: ``filter`` (default; its warm start always nearly satisfies the updates), ``on``
+        (smoother too) or ``off``. Not in the smoother by default: from an initial guess far
+        from the updates the loss lets them all go (the x-io foot walk diverged to 627 m).
+    max_reject_s: the filter's gate opens after this long without an accepted fix (s), and
+        stays open until a fix passes it again: a filter that has drifted is pulled back by the
+        fixes instead of rejecting all of them.
     """
 
     loss: str = "huber"
     scale: float = 3.0
     gate_prob: float = 0.999
+    max_reject_s: float = 5.0
+    contacts: str = "filter"
 
     def __post_init__(self) -> None:
         _choice("robust.loss", self.loss, LOSSES)
+        _choice("robust.contacts", self.contacts, ("filter", "on", "off"))
         if not (self.scale > 0) or self.scale != self.scale or self.scale == float("inf"):
             raise InputError(f"robust.scale must be a positive number of sigmas, got {self.scale}")
+        if not (self.max_reject_s >= 0):
+            raise InputError(f"robust.max_reject_s must be >= 0 s, got {self.max_reject_s}")
         if not (0.0 <= self.gate_prob < 1.0):
             raise InputError(f"robust.gate_prob must be in [0, 1), got {self.gate_prob}")
 

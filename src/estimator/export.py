@@ -171,8 +171,9 @@ def export_solver(cfg, sensors: dict[str, str], chain: str, has_gnss: bool, ante
         raise InputError("exists and is not empty; use --force to replace it", file=str(out))
     cfg = cfg.replace(solver="filter", window=int(window)) if window is not None else cfg.replace(solver="smoother")
     if window is not None:
-        main = Problem(make_spec(sensors, chain, window + 1, cfg, has_gnss, antenna_segment, arrival_prior=True))
-        first = Problem(make_spec(sensors, chain, 2, cfg, has_gnss, antenna_segment))
+        main = Problem(make_spec(sensors, chain, window + 1, cfg, has_gnss, antenna_segment, arrival_prior=True,
+                                 robust_irls=True))
+        first = Problem(make_spec(sensors, chain, 2, cfg, has_gnss, antenna_segment, robust_irls=True))
         problems = [main, first]
         mode = {"mode": "filter", "window": int(window)}
     else:

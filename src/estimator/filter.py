@@ -124,7 +124,7 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
             from gnssmocap.estimator.assembly import robust_rho
 
             c = p[st.par_idx[select[st.name], -1]]
-            _, w = robust_rho(st.loss, np.sum(val * val, axis=1), c)
+            _, w = robust_rho(st.loss.partition("+")[0], np.sum(val * val, axis=1), c)
             val = val * np.sqrt(w)[:, None]
             jac = jac * np.sqrt(w)[:, None, None]
         block = np.zeros((m * n_out, len(cols)))
@@ -237,6 +237,20 @@ def _predict(x_last: dict, inc, k: int, T: float) -> dict:
     }
 
 
+def _innovation_chi2(prob, x0, p, local: int, P_pos, gnss, k: int) -> float:
+    """chi-square of a new GNSS fix against the prediction (see the gating in ``run_filter``)."""
+    out = prob.nlp.linearize(x0, p, {"gnss_position": np.array([local])})
+    if not out:
+        return 0.0
+    r = out[0][2][0]
+    if P_pos is None:
+        return float(r @ r)
+    j = int(np.searchsorted(gnss.k, k))
+    w = 1.0 / np.array([gnss.sigma_hor_m[j], gnss.sigma_hor_m[j], gnss.sigma_vert_m[j]])
+    S = np.eye(3) + (w[:, None] * P_pos * w[None, :])
+    return float(r @ np.linalg.solve(S, r))
+
+
 def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
     import dataclasses
 
@@ -265,7 +279,8 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     def get(n: int, arrival: bool):
         key = (n, arrival)
         if key not in cache:
-            spec = make_spec(sensor_segments, chain, n, cfg, has_gnss, antenna_segment, arrival_prior=arrival)
+            spec = make_spec(sensor_segments, chain, n, cfg, has_gnss, antenna_segment, arrival_prior=arrival,
+                             robust_irls=True)
             prob, rep = prepare_problem(spec, codegen)
             for name in rep.get("built", {}):
                 cg_built[name] = rep["built"][name]
@@ -308,6 +323,8 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     gate = gnss_gate(cfg)
     gnss_at = set() if pre.gnss is None else {int(k_) for k_ in pre.gnss.k}
     rejected: dict[int, float] = {}
+    last_fix_k = 0
+    gate_forced_open = False
     deadline = t_start + cfg.solver_options.max_time_s if cfg.solver_options.max_time_s > 0 else None
     stopped_at = None
     t_loop = time.perf_counter()
@@ -341,16 +358,23 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 states[sn] = {f: np.vstack([keep[f], pred[f][None, :]]) for f in ("p", "v", "q", "bw")}
                 states[sn]["ba"] = d["ba"]
             x0 = prob.layout.pack(states)
-        x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p)
         if gate < np.inf and k in gnss_at:
-            chi = gnss_chi2(prob, x, p, np.array([n - 1]))
-            if len(chi) and chi[0] > gate:
-                rejected[k] = float(chi[0])
+            # innovation test at the prediction: the whitened residual of the new fix at the
+            # warm start, against its covariance I + W P W (P: the pelvis position covariance
+            # of the previous step, W the fix's whitening); after robust.max_reject_s without
+            # an accepted fix the gate opens, so a drifted filter is pulled back, not locked out
+            P = cov_p[k - 1] if covariance and k >= 1 and np.all(np.isfinite(cov_p[k - 1])) else None
+            chi = _innovation_chi2(prob, x0, p, n - 1, P, pre.gnss, k)
+            forced = gate_forced_open or (k - last_fix_k) * T > cfg.robust.max_reject_s
+            if chi > gate and not forced:
+                rejected[k] = chi
                 p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None,
                                     gnss_rejected=rejected)
-                it0 = stats.iterations
-                x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p)
-                stats.iterations += it0
+            else:
+                last_fix_k = k
+                # once forced open, the gate stays open until a fix passes it again
+                gate_forced_open = chi > gate
+        x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p)
         ok = stats.converged or (stats.status == "Maximum_Iterations_Exceeded" and stats.max_violation < 1e-6)
         if not ok:
             n_bad += 1

@@ -52,6 +52,8 @@ class ProblemSpec:
     hessian: str = "exact"
     arrival_prior: bool = False  # the filter's Gaussian prior on the first state
     gnss_loss: str = "none"  # robust loss on the GNSS residuals (config.Robust)
+    contacts_loss: str = "none"  # ... and on the zero-velocity residuals
+    robust_irls: bool = False  # robust terms with the IRLS Hessian (the filter's windows)
 
     def key(self) -> str:
         """A stable text of the structure (hashed by the code-generation cache)."""
@@ -72,6 +74,8 @@ class ProblemSpec:
             "hessian": self.hessian,
             "arrival": self.arrival_prior,
             "gnss_loss": self.gnss_loss,
+            "contacts_loss": self.contacts_loss,
+            "robust_irls": self.robust_irls,
         }
         return json.dumps(d, sort_keys=True, default=str)
 
@@ -84,6 +88,7 @@ def make_spec(
     has_gnss: bool,
     antenna_segment: str | None,
     arrival_prior: bool = False,
+    robust_irls: bool = False,
 ) -> ProblemSpec:
     """Structure from the sensor set (``{sensor: segment}``) and the configuration."""
     names = tuple(sensors)
@@ -132,6 +137,8 @@ def make_spec(
         hessian=cfg.solver_options.hessian,
         arrival_prior=arrival_prior,
         gnss_loss=cfg.robust.loss,
+        contacts_loss=cfg.robust.loss if cfg.robust.contacts == "on" or (cfg.robust.contacts == "filter" and robust_irls) else "none",
+        robust_irls=robust_irls,
     )
 
 
@@ -303,14 +310,16 @@ class Problem:
         self.stages.append(Stage(name, term, kind, fun, var_idx, par_idx, lbg, ubg, loss=loss))
 
     def _add_gnss(self, name: str, fun: ca.Function, z) -> None:
-        """A GNSS stage: plain least squares, or a robust stage whose theta carries the
-        loss scale as one more (last) entry."""
-        loss = self.spec.gnss_loss
+        self._add_robust(name, fun, z, self.spec.gnss_loss)
+
+    def _add_robust(self, name: str, fun: ca.Function, z, loss: str) -> None:
+        """A stage that is plain least squares (``loss`` none), or a robust stage whose theta
+        carries the loss scale as one more (last) entry."""
         if loss == "none":
             self._add(name, name, "cost", fun, z, fun.size1_in(1))
             return
         f = _with_scale_param(fun)
-        self._add(name, name, "robust", f, z, f.size1_in(1), loss=loss)
+        self._add(name, name, "robust", f, z, f.size1_in(1), loss=loss + ("+irls" if self.spec.robust_irls else ""))
 
     def _build_stages(self) -> None:
         sp, L, t = self.spec, self.layout, self.spec.terms
@@ -379,7 +388,7 @@ class Problem:
             self._add("leg_length", "leg_length", "constraint", f, np.vstack(rows), 18, lbg=-np.inf, ubg=0.0)
         if sp.feet and t.contacts:
             f = _wrap_model("zero_velocity", "zero_velocity", ("v_S",), ("sig",), flag=True)
-            self._add("contacts", "contacts", "cost", f, np.vstack([L.idx(s, "v") for s in sp.feet]), 2)
+            self._add_robust("contacts", f, np.vstack([L.idx(s, "v") for s in sp.feet]), sp.contacts_loss)
         a = sp.antenna_sensor
         if a is not None and t.gnss_position:
             f = _wrap_model("gnss_position", "gnss_position", ("p_S", "v_S", "q_LS", "bw"),
@@ -493,7 +502,10 @@ class Problem:
             for s in sp.feet:
                 st = pre.stance.get(s)
                 flag = np.zeros(n) if st is None else st[ks].astype(float)
-                rows.append(np.column_stack([np.full(n, sig.zero_velocity_mps), flag]))
+                cols = [np.full(n, sig.zero_velocity_mps), flag]
+                if sp.contacts_loss != "none":
+                    cols.append(np.full(n, cfg.robust.scale))
+                rows.append(np.column_stack(cols))
             P.set("contacts", np.vstack(rows))
         if "gnss_position" in P.names() or "gnss_velocity" in P.names():
             self._fill_gnss(pre, cfg, ks, sig, gnss_rejected)
