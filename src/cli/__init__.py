@@ -27,6 +27,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "import_",
     "sync",
     "record",
+    "ablate",
+    "plot",
 )
 
 

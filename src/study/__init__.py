@@ -1,0 +1,30 @@
+"""Studies over many estimates: the ablation grid of issue 8 (``gnssmocap ablate``).
+
+See :mod:`gnssmocap.study.ablation` and docs/ablation.md.
+"""
+
+from gnssmocap.study.ablation import (
+    Axis,
+    RunSpec,
+    StudyResult,
+    ablate,
+    execute_run,
+    parse_grid,
+    plan_study,
+    run_study,
+    study_metrics,
+    write_study_tables,
+)
+
+__all__ = [
+    "Axis",
+    "RunSpec",
+    "StudyResult",
+    "ablate",
+    "execute_run",
+    "parse_grid",
+    "plan_study",
+    "run_study",
+    "study_metrics",
+    "write_study_tables",
+]
