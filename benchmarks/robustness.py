@@ -8,8 +8,9 @@ Writes ``robustness.json`` and ``robustness.md``:
   horizontal RMSE of the outlier-free run, of the run with outliers (robust loss + gate, the
   default) and with plain least squares without gating; smoother and filter (L = 10); the epochs
   rejected vs the simulator's outliers;
-- outages: walking (200 s) with a 30 s and a 120 s GNSS outage: horizontal pelvis error at the
-  start, largest within, and at the end of the outage, with and without contacts (smoother);
+- outages: walking with a 30 s and a 120 s GNSS outage from 50 s: horizontal pelvis error at the
+  start, largest within, and at the end of the outage, with and without contacts, smoother and
+  filter;
 - long: a 30-minute biking session (18,000 steps) estimated whole by the smoother in a child
   process: wall time and peak resident memory (``ru_maxrss``).
 
@@ -92,8 +93,8 @@ def outages(tmp: Path) -> dict:
     for length in (30.0, 120.0):
         start = 50.0
         s = simulate(SimConfig(scenario="walking", seed=22, duration_s=start + length + 30.0, gnss_outages=((start, length),)))
-        for contacts in (True, False):
-            est = api.estimate(s, api.EstimatorConfig().with_terms(contacts=contacts))
+        for solver, contacts in (("smoother", True), ("smoother", False), ("filter", True), ("filter", False)):
+            est = api.estimate(s, api.EstimatorConfig(solver=solver).with_terms(contacts=contacts))
             e = _err_h(est, s)
             inside = (est.t_s >= start) & (est.t_s <= start + length)
             k0 = int(np.argmax(inside))
@@ -101,8 +102,8 @@ def outages(tmp: Path) -> dict:
             row = {"converged": est.converged, "err_at_start_m": float(e[k0]), "err_max_within_m": float(e[inside].max()),
                    "err_at_end_m": float(e[k1]), "err_rms_outside_m": float(np.sqrt(np.mean(e[~inside] ** 2))),
                    "growth_m": float(e[inside].max() - e[k0])}
-            out[f"{length:.0f}s/contacts={'on' if contacts else 'off'}"] = row
-            print(length, contacts, row, flush=True)
+            out[f"{length:.0f}s/{solver}/contacts={'on' if contacts else 'off'}"] = row
+            print(length, solver, contacts, row, flush=True)
     return out
 
 
@@ -167,7 +168,7 @@ def main() -> int:
                          f"{r['robust_vs_clean']:.3f} | {r['outliers_plain']['pelvis_rmse_h_m']:.3f} | {r['plain_vs_clean']:.2f} | "
                          f"{r.get('rejected_true_outliers')}/{r['n_outliers']} / {r.get('rejected_not_outliers')} |")
     if "outages" in res:
-        lines += ["", "## GNSS outages (walking, smoother)", "", "| outage | at start m | max within m | at end m | growth m |", "|---|---|---|---|---|"]
+        lines += ["", "## GNSS outages (walking)", "", "| outage | at start m | max within m | at end m | growth m |", "|---|---|---|---|---|"]
         for k, r in res["outages"].items():
             lines.append(f"| {k} | {r['err_at_start_m']:.2f} | {r['err_max_within_m']:.2f} | {r['err_at_end_m']:.2f} | {r['growth_m']:.2f} |")
     if "long" in res:

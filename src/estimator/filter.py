@@ -374,7 +374,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 last_fix_k = k
                 # once forced open, the gate stays open until a fix passes it again
                 gate_forced_open = chi > gate
-        x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p)
+        x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p, cost_terms=False)
         ok = stats.converged or (stats.status == "Maximum_Iterations_Exceeded" and stats.max_violation < 1e-6)
         if not ok:
             n_bad += 1

@@ -150,8 +150,9 @@ def make_solver(nlp, options, name: str = "gnssmocap", callback=None) -> ca.Func
     return ca.nlpsol(name, "ipopt", nlp.nlp, opts)
 
 
-def run(solver: ca.Function, nlp, x0, p, lbx=None, ubx=None, lam_x0=None, lam_g0=None):
-    """One solve; returns (x, lam_g, lam_x, stats)."""
+def run(solver: ca.Function, nlp, x0, p, lbx=None, ubx=None, lam_x0=None, lam_g0=None, cost_terms: bool = True):
+    """One solve; returns (x, lam_g, lam_x, stats). ``cost_terms=False`` skips the cost per
+    term (the filter's steps do not report it)."""
     args = {"x0": x0, "p": p, "lbg": nlp.lbg, "ubg": nlp.ubg}
     if lbx is not None:
         args["lbx"] = lbx
@@ -178,7 +179,7 @@ def run(solver: ca.Function, nlp, x0, p, lbx=None, ubx=None, lam_x0=None, lam_g0
         t_function_s=t_fun,
         t_linear_algebra_s=max(wall - t_fun, 0.0),
         cost=float(sol["f"]),
-        cost_by_term=nlp.cost_by_term(x, p),
+        cost_by_term=nlp.cost_by_term(x, p) if cost_terms else {},
         max_violation=viol,
         n_x=nlp.n_x,
         n_g=nlp.n_g,
