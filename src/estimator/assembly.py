@@ -264,7 +264,9 @@ class AssembledNLP:
     ``term_cost`` (a Function ``(x, p) -> cost per term``), ``g_fun``.
     """
 
-    def __init__(self, n_x: int, n_p: int, stages: list[Stage], hessian: str = "exact"):
+    def __init__(self, n_x: int, n_p: int, stages: list[Stage], hessian: str = "exact", functions=None):
+        """``functions``: optional ``derivs -> {i: [value, gradient, Hessian(, residual
+        Jacobian)]}`` giving drop-in replacements (compiled ones) before the one assembly."""
         if hessian not in ("exact", "gauss-newton"):
             raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
         self.n_x = int(n_x)
@@ -275,6 +277,8 @@ class AssembledNLP:
             if s.var_idx.max(initial=-1) >= n_x or s.par_idx.max(initial=-1) >= n_p:
                 raise ValueError(f"stage {s.name}: index out of range")
         self.derivs = [_derive(s, hessian) for s in self.stages]
+        if functions is not None:
+            self._swap(functions(self.derivs))
         self._build()
 
     def _build(self) -> None:
@@ -422,13 +426,16 @@ class AssembledNLP:
         """Replace stage ``i``'s (value, gradient, Hessian[, residual Jacobian]) functions by
         drop-in equivalents — compiled ones (``gnssmocap.estimator.codegen``) — and
         re-assemble. Same inputs, outputs and sparsity, so the NLP is unchanged."""
+        self._swap(funs)
+        self._build()
+
+    def _swap(self, funs: dict[int, list[ca.Function]]) -> None:
         import dataclasses
 
         for i, fs in funs.items():
             d = self.derivs[i]
             rj = fs[3] if len(fs) > 3 else d.f_rj
             self.derivs[i] = dataclasses.replace(d, f_val=fs[0], f_grad=fs[1], f_hess=fs[2], f_rj=rj)
-        self._build()
 
     def linearize(self, x: np.ndarray, p: np.ndarray, select: dict[str, np.ndarray]):
         """Residuals/constraints and their Jacobians for the selected instances of stages.

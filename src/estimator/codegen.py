@@ -71,18 +71,22 @@ class CodegenOptions:
     def resolved_compiler(self) -> str:
         return self.compiler or os.environ.get("CC", "gcc")
 
-    def apply(self, problem) -> dict:
-        """Compile (or load) the stage functions of a ``Problem``; the report as a dict."""
-        return compile_nlp(problem.nlp, self).as_dict()
+    def functions(self, derivs) -> tuple[dict, dict]:
+        """Compiled (built or cached) functions for the stages ``derivs`` of an NLP, and the
+        report as a dict (``AssembledNLP(functions=...)``)."""
+        externals, rep = compiled_functions(derivs, self)
+        return externals, rep.as_dict()
 
 
 @dataclass
 class CodegenReport:
-    """What one ``compile_nlp`` did: stages built (with gcc time) and stages loaded from cache."""
+    """What one ``compile_nlp`` did: stages built (with gcc time) and stages loaded from cache.
+
+    c_bytes and compile_s count the stages built in this call only."""
 
     built: dict[str, float] = field(default_factory=dict)  # stage -> compile seconds
     loaded: list[str] = field(default_factory=list)
-    generate_s: float = 0.0
+    hash_s: float = 0.0  # computing the stage keys
     compile_s: float = 0.0
     load_s: float = 0.0
     c_bytes: int = 0
@@ -186,15 +190,24 @@ def _build_entry(funs: list[ca.Function], key: str, cache: Path, opts: CodegenOp
 
 
 def compile_nlp(nlp, opts: CodegenOptions | None = None) -> CodegenReport:
-    """Replace the in-process stage functions of an ``AssembledNLP`` by compiled ones
-    (building what the cache lacks) and re-assemble it. Returns what was done."""
-    opts = opts or CodegenOptions()
+    """Replace the in-process stage functions of an assembled NLP by compiled ones (building
+    what the cache lacks) and re-assemble it. Returns what was done."""
+    externals, rep = compiled_functions(nlp.derivs, opts or CodegenOptions())
+    t0 = time.perf_counter()
+    nlp.use_functions(externals)
+    rep.load_s += time.perf_counter() - t0
+    return rep
+
+
+def compiled_functions(derivs, opts: CodegenOptions) -> tuple[dict[int, list[ca.Function]], CodegenReport]:
+    """``{stage index: [compiled functions]}`` for the stages ``derivs`` (building what the
+    cache lacks, loading the rest), and what was done."""
     cache = opts.resolved_cache()
     rep = CodegenReport()
     t0 = time.perf_counter()
     todo = []
     plan = []
-    for i, d in enumerate(nlp.derivs):
+    for i, d in enumerate(derivs):
         if d.stage.kind == "quadratic":
             continue  # assembled directly from parameters, nothing to generate
         funs = stage_functions(d)
@@ -203,7 +216,7 @@ def compile_nlp(nlp, opts: CodegenOptions | None = None) -> CodegenReport:
         plan.append((i, funs, key))
         if not (cache / key / _lib_name(key)).exists():
             todo.append((funs, key, d.stage.name))
-    rep.generate_s = time.perf_counter() - t0
+    rep.hash_s = time.perf_counter() - t0
     if todo:
         t1 = time.perf_counter()
         with ThreadPoolExecutor(max_workers=max(1, opts.jobs)) as pool:
@@ -220,25 +233,7 @@ def compile_nlp(nlp, opts: CodegenOptions | None = None) -> CodegenReport:
         if hit is None:  # one set of loaded functions per library and process
             hit = _LOADED[str(lib)] = [ca.external(f.name(), str(lib)) for f in funs]
         externals[i] = hit
-        if nlp.derivs[i].stage.name not in rep.built:
-            rep.loaded.append(nlp.derivs[i].stage.name)
-    nlp.use_functions(externals)
+        if derivs[i].stage.name not in rep.built:
+            rep.loaded.append(derivs[i].stage.name)
     rep.load_s = time.perf_counter() - t2
-    return rep
-
-
-def load_from_directory(nlp, directory: Path, library: Path) -> None:
-    """Use the stage functions of an exported solver's library (``gnssmocap export-solver``)."""
-    externals = {}
-    for i, d in enumerate(nlp.derivs):
-        if d.stage.kind == "quadratic":
-            continue
-        funs = stage_functions(d)
-        externals[i] = [ca.external(_exported_name(d.stage.name, f.name()), str(library)) for f in funs]
-    nlp.use_functions(externals)
-
-
-def _exported_name(stage: str, fname: str) -> str:
-    """Function names in an exported library: ``gm_<stage>__<role>`` (unique per library)."""
-    role = fname[len(stage) + 1 :] if fname.startswith(stage + "_") else fname
-    return f"gm_{stage}__{role}"
+    return externals, rep

@@ -211,14 +211,21 @@ def initial_priors(pre, spec, cfg, l_S) -> tuple[dict, np.ndarray]:
 
 
 def prepare_problem(spec, codegen=None):
-    """``Problem(spec)``, with its stage functions compiled when ``codegen`` is given
-    (``CodegenOptions`` or an exported solver's ``ExportedSolver``); returns (problem, report dict)."""
+    """``Problem(spec)``, its stage functions compiled when ``codegen`` is given
+    (``CodegenOptions`` or an exported solver's ``ExportedSolver``), substituted before the one
+    assembly; returns (problem, report dict)."""
     from gnssmocap.estimator.problem import Problem
 
-    problem = Problem(spec)
     if codegen is None:
-        return problem, {}
-    return problem, codegen.apply(problem)
+        return Problem(spec), {}
+    report: dict = {}
+
+    def functions(derivs):
+        externals, rep = codegen.functions(derivs)
+        report.update(rep)
+        return externals
+
+    return Problem(spec, functions=functions), report
 
 
 def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
@@ -290,8 +297,8 @@ def gnss_chi2(problem, x, p, local: np.ndarray) -> np.ndarray:
 
 def gnss_outliers(problem, x, p, cfg) -> tuple[np.ndarray, np.ndarray]:
     """Instants whose applied GNSS fix is beyond the gate at the solution x, and their chi2."""
-    gnss = getattr(problem, "_gnss_k_applied", None)
-    if gnss is None or not len(gnss):
+    gnss = problem._gnss_k_applied
+    if not len(gnss):
         return np.zeros(0, dtype=np.int64), np.zeros(0)
     chi = gnss_chi2(problem, x, p, gnss)
     if not len(chi):
@@ -323,7 +330,7 @@ def make_estimate(solver, layout, x, spec, pre, cfg, dims, set_name, sensor_segm
         gnss_k=gnss_k,
         gnss_rejected_k=extra.pop("gnss_rejected_k", None),
         gnss_rejected_chi2=extra.pop("gnss_rejected_chi2", None),
-        imu_gaps={k: np.asarray(v).copy() for k, v in getattr(pre, "imu_gaps", {}).items()},
+        imu_gaps={k: np.asarray(v).copy() for k, v in pre.imu_gaps.items()},
         log=list(pre.log),
         **extra,
     )

@@ -296,13 +296,14 @@ class ExportedSolver:
             cfg = cfg.replace(solver="smoother")
         return cls(d, m, cfg)
 
-    def apply(self, problem) -> dict:
-        """Load the library's stage functions into a ``Problem`` after checking that its
-        structure is the exported one (every stage present with the same code hash)."""
+    def functions(self, derivs) -> tuple[dict, dict]:
+        """The library's functions for the stages ``derivs`` of an NLP, after checking that its
+        structure is the exported one (every stage present with the same code hash), and a
+        report (``AssembledNLP(functions=...)``)."""
         by_name = {s["name"]: s for s in self.manifest["stages"]}
         lib = str(self.directory / LIBRARY)
         externals = {}
-        for i, d in enumerate(problem.nlp.derivs):
+        for i, d in enumerate(derivs):
             name = d.stage.name
             row = by_name.get(name)
             if row is None:
@@ -319,8 +320,7 @@ class ExportedSolver:
             except RuntimeError as err:
                 raise InputError(f"cannot load {row['functions'][0]} from {LIBRARY}: {str(err).splitlines()[0]}",
                                  file=str(self.directory)) from None
-        problem.nlp.use_functions(externals)
-        return {"solver_dir": str(self.directory), "structure_hash": self.manifest.get("structure_hash")}
+        return externals, {"solver_dir": str(self.directory), "structure_hash": self.manifest.get("structure_hash")}
 
 
 _MAKEFILE = """# Build the exported gnssmocap solver with plain gcc (no other dependency than libm).

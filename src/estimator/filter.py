@@ -318,7 +318,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     s_prev = 0
     # chi-square gating of GNSS epochs (issue 9): checked when an epoch arrives at the newest
     # instant, against the window's solution with it; a rejected epoch stays out for good
-    from gnssmocap.estimator.estimate import gnss_chi2, gnss_gate
+    from gnssmocap.estimator.estimate import gnss_gate
 
     gate = gnss_gate(cfg)
     gnss_at = set() if pre.gnss is None else {int(k_) for k_ in pre.gnss.k}

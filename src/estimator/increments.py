@@ -50,7 +50,7 @@ import numpy as np
 
 from gnssmocap.errors import InputError
 from gnssmocap.io.session import ImuStream, Session
-from gnssmocap.models.rotations import quat_exp, quat_mul, quat_normalize
+from gnssmocap.models.rotations import quat_exp, quat_mul, quat_normalize, skew
 
 #: processing instants may lie this far (s) outside the samples (float round-off of a grid)
 _TIME_TOL_S = 1e-6
@@ -128,17 +128,6 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return R
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1] = -v[..., 2]
-    S[..., 0, 2] = v[..., 1]
-    S[..., 1, 0] = v[..., 2]
-    S[..., 1, 2] = -v[..., 0]
-    S[..., 2, 0] = -v[..., 1]
-    S[..., 2, 1] = v[..., 0]
-    return S
-
-
 def _qdot(q: np.ndarray, w: np.ndarray) -> np.ndarray:
     """1/2 q ⊗ (0, w) for (K, 4) q and (K, 3) w."""
     qw, qx, qy, qz = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -161,12 +150,12 @@ def _deriv(state: tuple[np.ndarray, ...], w: np.ndarray, f: np.ndarray) -> tuple
     """Right-hand side of the preintegration + Jacobian ODEs (module docstring)."""
     q, v, _p, JR, Jvw, Jva, _Jpw, _Jpa = state
     R = _quat_to_matrix(q)
-    RSf = R @ _skew(f)
+    RSf = R @ skew(f)
     return (
         _qdot(q, w),
         np.einsum("kij,kj->ki", R, f),
         v,
-        -(_skew(w) @ JR) - _EYE3,
+        -(skew(w) @ JR) - _EYE3,
         -(RSf @ JR),
         -R,
         Jvw,

@@ -327,7 +327,7 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
     no_mag = [n for n, s in streams.items() if s.mag_S is None]
     _note(
         log,
-        f"initial orientation: accelerometer + magnetometer over the still interval"
+        "initial orientation: accelerometer + magnetometer over the still interval"
         + (f", carried back {t_s[j] - t_s[0]:.2f} s to t_0" if j > 0 else "")
         + (f"; no magnetometer on {no_mag}: heading arbitrary" if no_mag else ""),
         warn=bool(no_mag),

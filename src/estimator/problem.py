@@ -295,13 +295,15 @@ def _arrival_fun(n_sensors: int) -> ca.Function:
 class Problem:
     """The NLP of one :class:`ProblemSpec`, built once; solved many times with new parameters."""
 
-    def __init__(self, spec: ProblemSpec):
+    def __init__(self, spec: ProblemSpec, functions=None):
+        """``functions``: replacements for the stage functions (``AssembledNLP``), e.g.
+        compiled ones (``CodegenOptions.functions``)."""
         self.spec = spec
         self.layout = Layout(spec.sensors, spec.n_inst)
         self.params = ParamLayout()
         self.stages: list[Stage] = []
         self._build_stages()
-        self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian)
+        self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian, functions=functions)
 
     # -- structure -------------------------------------------------------------------------
     def _add(self, name: str, term: str, kind: str, fun: ca.Function, var_idx, width: int, lbg=None, ubg=None, loss=None):

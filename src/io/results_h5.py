@@ -113,7 +113,7 @@ def _write(h5: h5py.File, est) -> None:
         _ds(dg, "gnss_rejected_k", np.asarray(est.gnss_rejected_k, dtype=np.int64))
         _ds(dg, "gnss_rejected_chi2", np.asarray(est.gnss_rejected_chi2 if est.gnss_rejected_chi2 is not None
                                                  else np.zeros(len(est.gnss_rejected_k)), dtype=float))
-    if getattr(est, "imu_gaps", None):
+    if est.imu_gaps:
         ig = dg.create_group("imu_gaps_s")
         for k, v in est.imu_gaps.items():
             _ds(ig, k, np.asarray(v, dtype=float).reshape(-1, 2), "s")
