@@ -145,3 +145,19 @@ def test_smaller_sensor_sets_choose_their_preset_and_converge(sensors, preset, t
         assert "GNSS" not in " ".join(l for l in est.log if "without a lever arm" in l)
     else:  # no sensor on the antenna's segment: applied without a lever arm, and logged
         assert any("without a lever arm" in l for l in est.log)
+
+
+def test_stance_detector_settings_reach_preprocessing(noisy, hard, tmp_path, capsys):
+    """``[stance]`` / ``--set stance.KEY=V`` configures the SHOE detector of the estimate."""
+    out = tmp_path / "strict.h5"
+    # stationary runs must last 5 s: the 4-s still start and every foot-flat phase are dropped
+    assert main(["estimate", noisy.source_path, "-o", str(out), "-q", "--set", "stance.min_stance_s=5"]) == 0
+    strict = api.load_result(out)
+    assert strict.config["stance"]["min_stance_s"] == 5.0
+    for foot, flags in hard.stance.items():
+        assert flags.sum() > 0
+        assert strict.stance[foot].sum() < 0.5 * flags.sum(), foot
+        assert not np.any(strict.stance[foot] & ~flags), foot  # a stricter rule only removes instants
+    assert main(["estimate", noisy.source_path, "-o", str(tmp_path / "bad.h5"), "-q", "--set", "stance.gamma=-1"]) == 2
+    err = capsys.readouterr().err
+    assert "stance.gamma" in err and "Traceback" not in err

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from gnssmocap.errors import InputError
+from gnssmocap.estimator.stance import StanceConfig
 from gnssmocap.models.sigmas import Sigmas
 
 JOINT_MODES = ("constraint", "penalty", "off")
@@ -136,6 +137,9 @@ class EstimatorConfig:
     solver: ``smoother`` (whole recording) or ``filter`` (moving window of ``window`` steps).
     sensor_set: a preset of ``gnssmocap.models.body.SENSOR_SETS`` or ``auto`` (from the session).
     rate_hz: processing rate (10 Hz in the thesis). gnss_rule: ``next`` (section 3.5) or ``exact``.
+    stance: the SHOE stance detector's settings (``[stance]`` in a config file,
+        ``gnssmocap.estimator.stance.StanceConfig``), e.g. ``--set stance.gamma=5000`` for feet
+        that never rest as still as the default expects.
     """
 
     solver: str = "smoother"
@@ -152,6 +156,7 @@ class EstimatorConfig:
     terms: Terms = field(default_factory=Terms)
     sigmas: Sigmas = field(default_factory=Sigmas)
     robust: Robust = field(default_factory=Robust)
+    stance: StanceConfig = field(default_factory=StanceConfig)
     solver_options: SolverOptions = field(default_factory=SolverOptions)
 
     def __post_init__(self) -> None:
@@ -242,7 +247,7 @@ def _from_dict(cls: type, data: dict[str, Any], source: str, prefix: str = "") -
     try:
         return cls(**kwargs)
     except InputError as err:
-        raise InputError(err.detail, file=source) from None
+        raise InputError(err.detail, file=source, field=err.field) from None
     except (TypeError, ValueError) as err:
         raise InputError(str(err), file=source) from None
 

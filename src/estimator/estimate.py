@@ -157,6 +157,7 @@ def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=No
         sigma_vert_min_m=cfg.sigmas.gnss_vert_floor_m,
         sigma_speed_min_mps=cfg.sigmas.gnss_speed_floor_mps,
         max_gap_s=cfg.imu_max_gap_s,
+        stance=cfg.stance,
     )
     pre = preprocess(session, pcfg)
     dims = BodyDimensions.from_height(session.subject.height_m, session.subject.segment_lengths_m or None)
