@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from gnssmocap import api
+from gnssmocap import api, code_fingerprint
 from gnssmocap.errors import InputError
 from gnssmocap.study import ablate, parse_grid, plan_study
 from gnssmocap.study import ablation as abl
@@ -115,6 +115,19 @@ def test_stale_config_hash_is_not_reused(study):
     stale = abl.RunSpec(**{**spec.__dict__, "config_hash": "0" * 16})
     assert abl._reusable(stale, sha) is None
     assert abl._reusable(spec, "f" * 64) is None  # another session file
+
+
+def test_results_of_other_code_are_not_reused_unless_asked(study):
+    out, first = study
+    spec = first.specs[0]
+    _, sha = abl._load_session(spec.session_path)
+    assert spec.code == code_fingerprint() and len(spec.code) == 16
+    assert api.load_result(spec.result_path).code_fingerprint == spec.code
+    assert first.rows[0]["code_fingerprint"] == spec.code
+    other = abl.RunSpec(**{**spec.__dict__, "code": "0" * 16})  # as if the package source had changed
+    assert abl._reusable(other, sha) is None
+    any_code = plan_study([spec.session_path], parse_grid(GRID), out, any_code=True)[0]
+    assert any_code.code == "" and abl._reusable(any_code, sha) is not None
 
 
 def test_deleted_or_corrupt_result_is_redone(study, monkeypatch):

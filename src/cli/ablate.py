@@ -29,6 +29,9 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2; 1: in this process)")
     p.add_argument("--dask", metavar="ADDRESS", help="submit the runs to this Dask distributed scheduler instead")
     p.add_argument("--force", action="store_true", help="solve every run again even if its result file is valid")
+    p.add_argument("--any-code", action="store_true",
+                   help="reuse valid result files even if another version of the code computed them "
+                        "(default: only results of this code; the code_fingerprint column shows which)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -44,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.overrides:
         base = base.with_overrides(args.overrides)
     study = ablate(args.sessions, args.grid, args.output_dir, base=base, workers=args.workers,
-                   dask_address=args.dask, force=args.force, progress=not args.quiet)
+                   dask_address=args.dask, force=args.force, progress=not args.quiet, any_code=args.any_code)
     n = len(study.rows)
     reused = sum(bool(r.get("reused")) for r in study.rows)
     print(f"{n} runs ({reused} reused, {study.n_not_converged} not converged, {study.n_failed} failed) -> "

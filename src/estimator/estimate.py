@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gnssmocap import __version__
+from gnssmocap import __version__, code_fingerprint
 from gnssmocap.errors import InputError
 from gnssmocap.estimator.config import EstimatorConfig
 from gnssmocap.estimator.initial_guess import segment_from_sensor
@@ -62,6 +62,7 @@ class Estimate:
     covariance: dict[str, np.ndarray] = field(default_factory=dict)  # filter only
     log: list[str] = field(default_factory=list)
     version: str = __version__
+    code_fingerprint: str = field(default_factory=code_fingerprint)
 
     @property
     def converged(self) -> bool:

@@ -5,7 +5,7 @@ frame L whose geodetic origin is ``/reference``):
 
     /                       attrs format="gnssmocap-result", format_version=1, created_by,
                             solver ("smoother"|"filter"), sensor_set, converged (bool),
-                            status, session_path, session_sha256
+                            status, session_path, session_sha256, code_fingerprint
     /t_s                    (K,) s, processing instants
     /config                 attr json: the resolved EstimatorConfig
     /reference              attrs lat_deg, lon_deg, height_m, gravity_mps2
@@ -66,6 +66,7 @@ def _write(h5: h5py.File, est) -> None:
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "created_by": f"gnssmocap {__version__}",
+            "code_fingerprint": est.code_fingerprint,
             "solver": est.solver,
             "sensor_set": est.sensor_set,
             "converged": bool(st.converged),
@@ -154,6 +155,7 @@ class Result:
     step_latency_ms: np.ndarray | None
     covariance: dict[str, np.ndarray]
     log: list[str]
+    code_fingerprint: str = ""  # gnssmocap.code_fingerprint() of the code that computed it ("" if older)
 
 
 #: a gap between applied GNSS fixes longer than this ends an interval "with GNSS"
@@ -251,6 +253,7 @@ def read_result(path: str | os.PathLike) -> Result:
                 step_latency_ms=lat,
                 covariance=cov,
                 log=log,
+                code_fingerprint=str(h5.attrs.get("code_fingerprint", "")),
             )
     except InputError:
         raise

@@ -20,7 +20,8 @@ and ``DIR/summary.md``. Grid axes (``--grid KEY=V1,V2,...``):
 
 Resuming: a run whose result file exists, reads back as a valid result, and stores a config
 with the same hash (SHA-256 of the canonical JSON of the resolved config) computed from the
-same session file (SHA-256) is not solved again; its row is recomputed from the file. A
+same session file (SHA-256) by the same code (``gnssmocap.code_fingerprint``, a hash of the
+package source; ``any_code`` / ``--any-code`` lifts this) is not solved again; its row is recomputed from the file. A
 missing, truncated, corrupt or stale file is solved again (and replaced). A run that raises
 becomes a row with ``solver_status = "error"`` and the message; it is retried on a rerun.
 
@@ -89,7 +90,7 @@ STUDY_METRICS: tuple[str, ...] = (
 )
 #: per-run solver columns
 SOLVER_COLUMNS: tuple[str, ...] = ("solver_status", "converged", "iterations", "solve_wall_s", "build_s", "run_wall_s", "reused")
-TRAILING_COLUMNS: tuple[str, ...] = ("config_slug", "config_hash", "error", "result_path", "session_path")
+TRAILING_COLUMNS: tuple[str, ...] = ("config_slug", "config_hash", "code_fingerprint", "error", "result_path", "session_path")
 
 RESULT_STEM_MAX = 120  # longest slug used verbatim as a file name
 
@@ -209,6 +210,7 @@ class RunSpec:
     config_hash: str
     slug: str
     result_path: str
+    code: str = ""  # the code fingerprint a stored result must have to be reused ("" : any)
 
     def base_row(self) -> dict[str, Any]:
         row: dict[str, Any] = {"session": self.session}
@@ -218,15 +220,21 @@ class RunSpec:
         return row
 
 
-def plan_study(sessions: Sequence[str | os.PathLike], axes: Sequence[Axis], out_dir: str | os.PathLike, base=None) -> list[RunSpec]:
+def plan_study(sessions: Sequence[str | os.PathLike], axes: Sequence[Axis], out_dir: str | os.PathLike, base=None,
+               any_code: bool = False) -> list[RunSpec]:
     """Every (session, combination) run, sessions outermost, axes in the given order.
+
+    A stored result is reused only if this code computed it (``gnssmocap.code_fingerprint``),
+    unless ``any_code``.
 
     Every configuration is resolved (and so validated) here, before anything runs: a bad grid
     value is an ``InputError`` of the whole study, not a failed row.
     """
+    from gnssmocap import code_fingerprint
     from gnssmocap.estimator.config import EstimatorConfig
 
     base = base or EstimatorConfig()
+    code = "" if any_code else code_fingerprint()
     if not sessions:
         raise InputError("no session files given")
     stems: dict[str, str] = {}
@@ -252,7 +260,7 @@ def plan_study(sessions: Sequence[str | os.PathLike], axes: Sequence[Axis], out_
     specs = []
     for stem, spath in stems.items():
         for combo, cjson, chash, slug in configs:
-            specs.append(RunSpec(spath, stem, combo, cjson, chash, slug, str(runs_dir / stem / f"{slug}.h5")))
+            specs.append(RunSpec(spath, stem, combo, cjson, chash, slug, str(runs_dir / stem / f"{slug}.h5"), code))
     return specs
 
 
@@ -288,6 +296,8 @@ def _reusable(spec: RunSpec, session_sha: str):
         return None
     if res.session_sha256 and res.session_sha256 != session_sha:
         return None
+    if spec.code and res.code_fingerprint != spec.code:
+        return None  # computed by other code (or by a version that did not record it)
     return res
 
 
@@ -339,6 +349,7 @@ def result_row(result, session) -> dict[str, Any]:
         "iterations": m["iterations"],
         "solve_wall_s": m["solve_wall_s"],
         "build_s": m["build_s"],
+        "code_fingerprint": result.code_fingerprint,
     }
     row.update({k: m.get(k) for k in SPEC_METRICS})
     row.update(study_metrics(result, session))
@@ -616,18 +627,19 @@ class StudyResult:
 
 def ablate(sessions: Sequence[str | os.PathLike], grid: Iterable[str] | Sequence[Axis], out_dir: str | os.PathLike, *,
            base=None, workers: int = 2, dask_address: str | None = None, force: bool = False,
-           progress: bool = True) -> StudyResult:
+           progress: bool = True, any_code: bool = False) -> StudyResult:
     """Plan, run and tabulate a study (what ``gnssmocap ablate`` does).
 
     grid: ``"KEY=V1,V2"`` strings or :class:`Axis` objects; base: the EstimatorConfig the grid
-    values are applied to (default: the defaults).
+    values are applied to (default: the defaults); any_code: reuse valid stored results even if
+    other code computed them (their ``code_fingerprint`` column shows it).
     """
     grid = list(grid)
     axes = tuple(grid) if grid and all(isinstance(a, Axis) for a in grid) else parse_grid([str(g) for g in grid])
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError("is not a directory", file=str(out))
-    specs = plan_study(sessions, axes, out, base)
+    specs = plan_study(sessions, axes, out, base, any_code=any_code)
     out.mkdir(parents=True, exist_ok=True)
     rows = run_study(specs, workers=workers, dask_address=dask_address, force=force, progress=progress)
     csv_path, md_path = write_study_tables(rows, axes, out)
