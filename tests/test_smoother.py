@@ -161,3 +161,22 @@ def test_stance_detector_settings_reach_preprocessing(noisy, hard, tmp_path, cap
     assert main(["estimate", noisy.source_path, "-o", str(tmp_path / "bad.h5"), "-q", "--set", "stance.gamma=-1"]) == 2
     err = capsys.readouterr().err
     assert "stance.gamma" in err and "Traceback" not in err
+
+
+def test_gnss_corrects_a_wrong_initial_heading(tmp_path):
+    """The thesis' section 4.3.2: a start heading 15 deg off (the magnetic declination is 15 deg,
+    the estimator assumes 0) is corrected by GNSS once the subject walks, and stays off without."""
+    from gnssmocap.models.rotations import heading_of, quat_to_matrix, wrap_angle
+
+    path = tmp_path / "heading.h5"
+    api.save_session(simulate(SimConfig(scenario="walking", seed=7, still_s=4.0, duration_s=24.0, mag_declination_deg=15.0)), path)
+    s = api.load_session(path)
+    late = {}
+    for gnss in (True, False):
+        est = api.estimate(s, api.EstimatorConfig().with_terms(gnss_position=gnss, gnss_velocity=gnss))
+        idx = np.searchsorted(s.truth.t_s, est.t_s - 1e-9)
+        err = np.degrees(wrap_angle(heading_of(quat_to_matrix(est.segments["pelvis"].q_L))
+                                    - heading_of(quat_to_matrix(s.truth.segments["pelvis"].q_L[idx]))))
+        late[gnss] = np.abs(err[est.t_s > est.t_s[-1] - 5.0]).mean()
+    assert late[False] > 10.0  # the magnetometer's wrong heading, kept by the IMUs
+    assert late[True] < 5.0  # the walked direction seen by GNSS fixes it
