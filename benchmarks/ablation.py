@@ -1,7 +1,7 @@
 """The full seeded ablation of issue 8 and the thesis' qualitative findings, checked row by row.
 
     nice python benchmarks/ablation.py [--out benchmarks/out/ablation] [--workers 1]
-        [--walk-duration S] [--bike-duration S] [--seed 11]
+        [--walk-duration S] [--bike-duration S] [--seed 11] [--heading-error DEG] [--any-code]
 
 Sessions (simulated, seeded): the thesis' walking scenario (80 s: 20 s still, walking, running;
 ~110 m) and biking scenario (240 s, ~1 km, one stop) unless shorter durations are asked for.
@@ -14,11 +14,17 @@ a rerun only solves what is missing). Writes into ``--out``:
   1. GNSS bounds the drift (section 4.2.2): with GNSS the final horizontal error is below the
      one without GNSS and within twice the raw GNSS RMSE;
   2. GNSS corrects the heading (section 4.3.2): the pelvis heading RMSE with GNSS is not above
-     the one without;
+     the one without. The simulated magnetometer gives an almost exact initial heading, so
+     there is little to correct in the two sessions above; ``--heading-error DEG`` (default 15,
+     0: none) adds a walking session whose magnetic declination is DEG while the estimator
+     assumes 0 (a wrong initial heading, as from a magnetically disturbed start) with the grid
+     gnss on/off x solver smoother/filter (contacts on, hard joints);
   3. contacts matter most in the first seconds (figure 4.6, walking): with GNSS, switching the
      contacts off raises the pelvis error more in the first 10 s of motion than afterwards;
   4. filter vs smoother within ~1 m when biking (figure 4.2): the largest horizontal pelvis
      difference between the filter and the smoother of the same configuration is <= 1.5 m.
+     With the default correlated GNSS errors even the optimal filter/smoother pair differs by
+     more (``benchmarks/filter_gap.py``, ``docs/filter.md``).
 The session files and result files go to ``--out``/work (git-ignored). Nothing is asserted.
 """
 
@@ -37,6 +43,7 @@ from gnssmocap.study import ablate
 
 GRID = ("gnss=on,off", "contacts=on,off", "joints=constraint,penalty:1e-2,penalty:1e-3", "solver=smoother,filter")
 KEYS = ("gnss", "contacts", "joints", "solver")
+HEADING_GRID = ("gnss=on,off", "contacts=on", "joints=constraint", "solver=smoother,filter")
 
 
 def _session(work: Path, name: str, **kw) -> Path:
@@ -139,6 +146,9 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--walk-duration", type=float, help="walking session length (default: the thesis' 80 s)")
     ap.add_argument("--bike-duration", type=float, help="biking session length (default: the thesis' 240 s, ~1 km)")
+    ap.add_argument("--heading-error", type=float, default=15.0, metavar="DEG",
+                    help="add a walking session with this initial-heading error (deg; 0: none)")
+    ap.add_argument("--any-code", action="store_true", help="reuse stored results of other code versions")
     ap.add_argument("--dask", metavar="ADDRESS")
     args = ap.parse_args()
     out = Path(args.out)
@@ -152,17 +162,27 @@ def main() -> int:
         bike_kw["duration_s"] = args.bike_duration
     sessions = [_session(work, "walking", **walk_kw), _session(work, "biking", **bike_kw)]
     t0 = time.perf_counter()
-    study = ablate(sessions, GRID, work, workers=args.workers, dask_address=args.dask)
-    wall = time.perf_counter() - t0
+    study = ablate(sessions, GRID, work, workers=args.workers, dask_address=args.dask, any_code=args.any_code)
     for name in ("ablation.csv", "summary.md"):
         (out / name).write_text((work / name).read_text())
     rows = _read_csv(work / "ablation.csv")
+    n_failed, n_nc = study.n_failed, study.n_not_converged
+    if args.heading_error:
+        hwork = out / "work-heading"
+        hs = _session(hwork, f"walking-heading{args.heading_error:g}", mag_declination_deg=args.heading_error, **walk_kw)
+        hstudy = ablate([hs], HEADING_GRID, hwork, workers=args.workers, dask_address=args.dask, any_code=args.any_code)
+        rows += _read_csv(hwork / "ablation.csv")
+        n_failed += hstudy.n_failed
+        n_nc += hstudy.n_not_converged
+    wall = time.perf_counter() - t0
     checks = check_findings(rows)
     (out / "findings.json").write_text(json.dumps(checks, indent=2))
     md = ["# Ablation benchmark (issue 8)", "",
           f"Sessions: walking ({_f(walk_kw.get('duration_s', 80.0), '{:g}')} s) and biking "
-          f"({_f(bike_kw.get('duration_s', 240.0), '{:g}')} s), seed {args.seed}; grid {', '.join(GRID)}; "
-          f"{len(rows)} runs, {study.n_failed} failed, {study.n_not_converged} not converged; "
+          f"({_f(bike_kw.get('duration_s', 240.0), '{:g}')} s), seed {args.seed}; grid {', '.join(GRID)}"
+          + (f"; a walking session with a {args.heading_error:g} deg initial-heading error, grid {', '.join(HEADING_GRID)}"
+             if args.heading_error else "") + "; "
+          f"{len(rows)} runs, {n_failed} failed, {n_nc} not converged; "
           f"study wall time {wall:.0f} s with {args.workers} worker(s) (reused runs cost ~0 s).", "",
           "## Thesis findings, row by row", "", findings_markdown(checks),
           "## The study", "", (work / "summary.md").read_text().split("\n", 2)[2]]
