@@ -286,15 +286,19 @@ def gnss_gate(cfg) -> float:
     return float(chi2.ppf(cfg.robust.gate_prob, 3))
 
 
+def gnss_residuals(problem, x, p, local) -> np.ndarray:
+    """(m, 3) whitened GNSS position residuals at the given window instants ((0, 3) without
+    the term)."""
+    if not len(local) or not any(s.name == "gnss_position" for s in problem.nlp.stages):
+        return np.zeros((0, 3))
+    out = problem.nlp.linearize(x, p, {"gnss_position": np.asarray(local, dtype=np.int64)})
+    return out[0][2] if out else np.zeros((0, 3))
+
+
 def gnss_chi2(problem, x, p, local: np.ndarray) -> np.ndarray:
     """|r|^2 of the whitened GNSS position residual at the given window instants."""
-    if not len(local) or not any(s.name == "gnss_position" for s in problem.nlp.stages):
-        return np.zeros(0)
-    out = problem.nlp.linearize(x, p, {"gnss_position": np.asarray(local, dtype=np.int64)})
-    if not out:
-        return np.zeros(0)
-    _, _, val, _ = out[0]
-    return np.sum(val * val, axis=1)
+    r = gnss_residuals(problem, x, p, local)
+    return np.sum(r * r, axis=1)
 
 
 def gnss_outliers(problem, x, p, cfg) -> tuple[np.ndarray, np.ndarray]:

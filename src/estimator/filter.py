@@ -39,10 +39,12 @@ import time
 import numpy as np
 import scipy.linalg
 
-from gnssmocap.estimator.estimate import Estimate, antenna_lever_arm, initial_priors, make_estimate
+from gnssmocap.estimator.assembly import robust_rho
+from gnssmocap.estimator.estimate import (Estimate, antenna_lever_arm, gnss_gate, gnss_residuals, initial_priors,
+                                          make_estimate, prepare_problem)
 from gnssmocap.estimator.solve import SolveStats, make_solver
 from gnssmocap.models.frames import GRAVITY_L
-from gnssmocap.models.rotations import quat_mul, quat_normalize, quat_to_matrix
+from gnssmocap.models.rotations import quat_mul, quat_normalize, quat_to_matrix, skew
 
 
 def quat_tangent(q: np.ndarray) -> np.ndarray:
@@ -121,8 +123,6 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
     for st, vi, val, jac in nlp.linearize(x, p, select):
         m, n_out, n_z = jac.shape
         if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
-            from gnssmocap.estimator.assembly import robust_rho
-
             c = p[st.par_idx[select[st.name], -1]]
             _, w = robust_rho(st.loss.partition("+")[0], np.sum(val * val, axis=1), c)
             val = val * np.sqrt(w)[:, None]
@@ -182,8 +182,7 @@ def pelvis_covariance(cov: np.ndarray, sensors: tuple, q_LS: np.ndarray, mount, 
     S = cov[np.ix_(sl, sl)]
     R = quat_to_matrix(quat_normalize(q_LS))
     u = quat_to_matrix(mount.q_BS).T @ mount.r_B_m
-    ux = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
-    Jp = np.hstack([np.eye(3), R @ ux])  # p_B = p_S - R_LS u, right perturbation of q_LS
+    Jp = np.hstack([np.eye(3), R @ skew(u)])  # p_B = p_S - R_LS u, right perturbation of q_LS
     ez = R.T @ np.array([0.0, 0.0, 1.0])
     return Jp @ S @ Jp.T, float(ez @ S[3:, 3:] @ ez)
 
@@ -239,10 +238,10 @@ def _predict(x_last: dict, inc, k: int, T: float) -> dict:
 
 def _innovation_chi2(prob, x0, p, local: int, P_pos, gnss, k: int) -> float:
     """chi-square of a new GNSS fix against the prediction (see the gating in ``run_filter``)."""
-    out = prob.nlp.linearize(x0, p, {"gnss_position": np.array([local])})
-    if not out:
+    res = gnss_residuals(prob, x0, p, [local])
+    if not len(res):
         return 0.0
-    r = out[0][2][0]
+    r = res[0]
     if P_pos is None:
         return float(r @ r)
     j = int(np.searchsorted(gnss.k, k))
@@ -254,7 +253,6 @@ def _innovation_chi2(prob, x0, p, local: int, P_pos, gnss, k: int) -> float:
 def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
     import dataclasses
 
-    from gnssmocap.estimator.estimate import prepare_problem
     from gnssmocap.estimator.initial_guess import initial_guess
     from gnssmocap.estimator.problem import make_spec
     from gnssmocap.estimator.solve import run
@@ -316,10 +314,8 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     x_prev = None
     prev_layout = None
     s_prev = 0
-    # chi-square gating of GNSS epochs (issue 9): checked when an epoch arrives at the newest
-    # instant, against the window's solution with it; a rejected epoch stays out for good
-    from gnssmocap.estimator.estimate import gnss_gate
-
+    # chi-square gating of GNSS epochs (issue 9): an epoch is tested against the prediction
+    # when it arrives at the newest instant (below); a rejected epoch stays out for good
     gate = gnss_gate(cfg)
     gnss_at = set() if pre.gnss is None else {int(k_) for k_ in pre.gnss.k}
     rejected: dict[int, float] = {}

@@ -15,7 +15,7 @@ import numpy as np
 
 from gnssmocap.models.body import JOINTS, BodyDimensions
 from gnssmocap.models.frames import GRAVITY_L
-from gnssmocap.models.rotations import quat_conj, quat_mul, quat_normalize, quat_to_matrix
+from gnssmocap.models.rotations import quat_conj, quat_exp, quat_mul, quat_normalize, quat_to_matrix, rot_z
 
 #: forward-kinematics order (parents before children)
 _FK_ORDER = ("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
@@ -56,8 +56,7 @@ def _fit_yaw_shift(a: np.ndarray, b: np.ndarray, min_extent_m: float = 5.0) -> t
     yaw = 0.0
     if np.ptp(a[:, :2], axis=0).max() >= min_extent_m:
         yaw = float(np.arctan2(np.sum(A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0]), np.sum(A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1])))
-    c, s = np.cos(yaw), np.sin(yaw)
-    shift = cb - np.array([c * ca_[0] - s * ca_[1], s * ca_[0] + c * ca_[1], ca_[2]])
+    shift = cb - rot_z(yaw) @ ca_
     return yaw, shift
 
 
@@ -161,9 +160,9 @@ def initial_guess(
         if root in pos:
             # pulled onto the GNSS track: the yaw and shift that best map the foot track onto it
             yaw, shift = _fit_yaw_shift(zupt_root, pos[root])
-            Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+            Rz = rot_z(yaw)
             pos[root] = zupt_root @ Rz.T + shift
-            qz = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+            qz = quat_exp(np.array([0.0, 0.0, yaw]))
             for s in sensors:
                 q[s] = quat_normalize(quat_mul(qz, q[s]))
             for s in feet:

@@ -272,9 +272,8 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
             imu_gaps[n] = np.column_stack([ts[:-1][big], ts[1:][big]])
             _note(log, f"imu {n}: {int(np.sum(big))} sample gap(s) longer than {cfg.max_gap_factor:g} periods "
                   f"(longest {dts[big].max():.3f} s); interpolated across and flagged", warn=True)
-        fl = getattr(s, "flags", None)
-        if fl is not None and np.any(np.asarray(fl) != 0):
-            _note(log, f"imu {n}: {int(np.count_nonzero(fl))} sample(s) flagged as repaired by the importer")
+        if s.flags is not None and np.any(np.asarray(s.flags) != 0):
+            _note(log, f"imu {n}: {int(np.count_nonzero(s.flags))} sample(s) flagged as repaired by the importer")
 
     # 2. still interval
     try:

@@ -36,6 +36,7 @@ them D of 0.25-0.5 m/s^2 (lever-arm accelerations the gyroscope does not compens
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -338,7 +339,7 @@ class StanceAgreement:
     share_flagged_in_swing: float
 
     def to_dict(self) -> dict:
-        return {f: getattr(self, f) for f in self.__dataclass_fields__}
+        return dataclasses.asdict(self)
 
 
 def stance_agreement(t_s: np.ndarray, flags: np.ndarray, swings_s: np.ndarray, span_s: tuple[float, float]) -> StanceAgreement:
