@@ -80,11 +80,11 @@ def outliers(tmp: Path, skip_filter: bool) -> dict:
 
 def _err_h(est, session):
     """Horizontal pelvis error (m) at the estimate's instants (as in metrics.compute_metrics)."""
-    from gnssmocap.estimator.metrics import _interp_rows, convert_frame
+    from gnssmocap.estimator.metrics import interp_rows, convert_frame
 
     tr = session.truth
     p_est = convert_frame(est.segments["pelvis"].p_L, est.reference, session.reference or est.reference)
-    p_true = _interp_rows(est.t_s, tr.t_s, tr.segments["pelvis"].p_L)
+    p_true = interp_rows(est.t_s, tr.t_s, tr.segments["pelvis"].p_L)
     return np.linalg.norm(p_est[:, :2] - p_true[:, :2], axis=1)
 
 

@@ -25,6 +25,8 @@ import os
 
 import numpy as np
 
+from gnssmocap.estimator.metrics import interp_rows
+
 
 def _plt():
     import matplotlib
@@ -72,12 +74,11 @@ def _gnss_fixes(session, ref):
     """(t_s on the session clock, ENU (M,3) about ``ref``) of the valid fixes, or None."""
     if session is None or session.gnss is None or not len(session.gnss):
         return None
-    import pymap3d
+    from gnssmocap.estimator.gnss_prep import geodetic_to_enu, valid_fix_mask
 
     g = session.gnss
-    ok = np.asarray(g.fix_quality) > 0
-    e, n, u = pymap3d.geodetic2enu(g.lat_deg[ok], g.lon_deg[ok], g.height_m[ok], ref.lat_deg, ref.lon_deg, ref.height_m)
-    return np.asarray(g.t_s)[ok] + session.clock_offset(g.clock), np.column_stack([e, n, u])
+    ok = valid_fix_mask(g)
+    return np.asarray(g.t_s)[ok] + session.clock_offset(g.clock), geodetic_to_enu(g.lat_deg[ok], g.lon_deg[ok], g.height_m[ok], ref)
 
 
 # -- labels --------------------------------------------------------------------------------
@@ -166,19 +167,20 @@ def error_norm_figure(results: dict, session, path: str | os.PathLike, against: 
             raise ValueError("error against the truth needs a session with ground truth")
         for label, res in results.items():
             p = _pelvis_en(res, ref)
-            pt = np.column_stack([np.interp(res.t_s, tr.t_s, tr.segments["pelvis"].p_L[:, i]) for i in range(3)])
+            pt = interp_rows(res.t_s, tr.t_s, tr.segments["pelvis"].p_L)
             ax.plot(res.t_s - t0, np.linalg.norm((p - pt)[:, :2], axis=1), lw=1.2, label=label)
         fixes = _gnss_fixes(session, ref)
         if fixes is not None and tr.gnss_antenna_p_L is not None and tr.gnss_t_s is not None:
             # the truth holds the antenna at every epoch of the session (one to one)
-            ok = np.asarray(session.gnss.fix_quality) > 0
+            from gnssmocap.estimator.gnss_prep import valid_fix_mask
+
+            ok = valid_fix_mask(session.gnss)  # the mask of _gnss_fixes
             if len(ok) == len(tr.gnss_antenna_p_L):
                 err = np.linalg.norm(fixes[1][:, :2] - tr.gnss_antenna_p_L[ok, :2], axis=1)
                 ax.plot(tr.gnss_t_s[ok] - t0, err, ".", ms=2, color="0.6", label="raw GNSS (antenna)")
         _finish(plt, fig, ax, path, "time (s)", "horizontal error (m)", "pelvis position error against the truth")
         return
-    from gnssmocap.estimator.metrics import convert_frame
-    from gnssmocap.study.ablation import antenna_track
+    from gnssmocap.estimator.metrics import antenna_track, convert_frame
 
     fixes = _gnss_fixes(session, ref)
     if fixes is None:
@@ -187,7 +189,7 @@ def error_norm_figure(results: dict, session, path: str | os.PathLike, against: 
     for label, res in results.items():
         a = convert_frame(antenna_track(res, session.gnss), res.reference, ref)
         m = (tg >= res.t_s[0]) & (tg <= res.t_s[-1])
-        a_at = np.column_stack([np.interp(tg[m], res.t_s, a[:, i]) for i in range(3)])
+        a_at = interp_rows(tg[m], res.t_s, a)
         ax.plot(tg[m] - t0, np.linalg.norm((a_at - y[m])[:, :2], axis=1), lw=1.2, label=label)
     _finish(plt, fig, ax, path, "time (s)", "horizontal difference (m)", "estimated antenna position against the GNSS fixes")
 
@@ -195,14 +197,13 @@ def error_norm_figure(results: dict, session, path: str | os.PathLike, against: 
 def difference_norm_figure(filter_result, smoother_result, session, path: str | os.PathLike) -> None:
     """Thesis figure 4.4: ||filter - smoother|| and ||GNSS - smoother|| (horizontal, m) over time,
     the smoother's antenna position as the reference."""
-    from gnssmocap.estimator.metrics import convert_frame
-    from gnssmocap.study.ablation import antenna_track
+    from gnssmocap.estimator.metrics import antenna_track, convert_frame
 
     plt = _plt()
     ref = _reference(session, {"s": smoother_result})
     t = smoother_result.t_s
     ps = _pelvis_en(smoother_result, ref)
-    pf = np.column_stack([np.interp(t, filter_result.t_s, _pelvis_en(filter_result, ref)[:, i]) for i in range(3)])
+    pf = interp_rows(t, filter_result.t_s, _pelvis_en(filter_result, ref))
     fig, ax = plt.subplots(figsize=(9, 4))
     ax.plot(t - t[0], np.linalg.norm((pf - ps)[:, :2], axis=1), lw=1.2, label="filter - smoother (pelvis)")
     fixes = _gnss_fixes(session, ref)
@@ -210,7 +211,7 @@ def difference_norm_figure(filter_result, smoother_result, session, path: str | 
         tg, y = fixes
         a = convert_frame(antenna_track(smoother_result, session.gnss), smoother_result.reference, ref)
         m = (tg >= t[0]) & (tg <= t[-1])
-        a_at = np.column_stack([np.interp(tg[m], t, a[:, i]) for i in range(3)])
+        a_at = interp_rows(tg[m], t, a)
         ax.plot(tg[m] - t[0], np.linalg.norm((y[m] - a_at)[:, :2], axis=1), ".", ms=3, color="0.5",
                 label="GNSS - smoother (antenna)")
     _finish(plt, fig, ax, path, "time (s)", "horizontal difference (m)", "filter and GNSS against the smoother")
@@ -258,7 +259,7 @@ def filter_closeup_figure(filter_result, smoother_result, session, path, t0_s: f
     ax.plot(t[m], along(ps[m], t[m]), "-", lw=1.5, label="smoother")
     if session is not None and session.truth is not None:
         tr = session.truth
-        pt = np.column_stack([np.interp(t[m], tr.t_s, tr.segments["pelvis"].p_L[:, i]) for i in range(3)])
+        pt = interp_rows(t[m], tr.t_s, tr.segments["pelvis"].p_L)
         ax.plot(t[m], along(pt, t[m]), "k--", lw=1, label="truth")
     _finish(plt, fig, ax, path, "time (s)", "along-track position minus constant speed (m)", "filter vs smoother, pelvis (close-up)")
 

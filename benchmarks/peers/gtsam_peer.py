@@ -76,12 +76,13 @@ from gnssmocap.estimator.estimate import (
     build_outputs,
     file_sha256,
     initial_priors,
+    preprocess_config,
     resolve_sensor_set,
 )
 from gnssmocap.estimator.increments import stream_offset_s
 from gnssmocap.estimator.initial_guess import initial_guess
 from gnssmocap.estimator.layout import Layout
-from gnssmocap.estimator.preprocess import PreprocessConfig, preprocess
+from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.problem import make_spec
 from gnssmocap.estimator.solve import SolveStats
 from gnssmocap.io.session import Session
@@ -508,12 +509,7 @@ def run_peer(session: Session, cfg: EstimatorConfig | None = None, peer: PeerCon
     peer = peer or PeerConfig()
     t0 = time.perf_counter()
     set_name, sensor_segments, chain = resolve_sensor_set(session, cfg.sensor_set)
-    pcfg = PreprocessConfig(
-        rate_hz=cfg.rate_hz, gnss_rule=cfg.gnss_rule, use_given_contacts=cfg.use_given_contacts,
-        sensors=tuple(sensor_segments), sigma_hor_min_m=cfg.sigmas.gnss_hor_floor_m,
-        sigma_vert_min_m=cfg.sigmas.gnss_vert_floor_m, sigma_speed_min_mps=cfg.sigmas.gnss_speed_floor_mps,
-    )
-    pre = preprocess(session, pcfg)
+    pre = preprocess(session, preprocess_config(cfg, sensor_segments))
     dims = BodyDimensions.from_height(session.subject.height_m, session.subject.segment_lengths_m or None)
     g = build_graph(session, pre, cfg, peer, dims, sensor_segments, chain)
     build_s = time.perf_counter() - t0

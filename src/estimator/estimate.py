@@ -144,12 +144,11 @@ def estimate(session: Session, cfg: EstimatorConfig | None = None, progress: boo
         return _estimate(session, cfg, progress, codegen or None)
 
 
-def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=None) -> Estimate:
-    from gnssmocap.estimator.preprocess import PreprocessConfig, preprocess
+def preprocess_config(cfg: EstimatorConfig, sensor_segments: dict[str, str]):
+    """The ``PreprocessConfig`` of an estimate with ``cfg`` on these sensors."""
+    from gnssmocap.estimator.preprocess import PreprocessConfig
 
-    t_start = time.perf_counter()
-    set_name, sensor_segments, chain = resolve_sensor_set(session, cfg.sensor_set)
-    pcfg = PreprocessConfig(
+    return PreprocessConfig(
         rate_hz=cfg.rate_hz,
         gnss_rule=cfg.gnss_rule,
         use_given_contacts=cfg.use_given_contacts,
@@ -160,7 +159,14 @@ def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=No
         max_gap_s=cfg.imu_max_gap_s,
         stance=cfg.stance,
     )
-    pre = preprocess(session, pcfg)
+
+
+def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=None) -> Estimate:
+    from gnssmocap.estimator.preprocess import preprocess
+
+    t_start = time.perf_counter()
+    set_name, sensor_segments, chain = resolve_sensor_set(session, cfg.sensor_set)
+    pre = preprocess(session, preprocess_config(cfg, sensor_segments))
     dims = BodyDimensions.from_height(session.subject.height_m, session.subject.segment_lengths_m or None)
     if cfg.solver == "filter":
         from gnssmocap.estimator.filter import run_filter

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gnssmocap.estimator.metrics import interp_rows
 from gnssmocap.models.body import JOINTS, BodyDimensions
 from gnssmocap.models.frames import GRAVITY_L
 from gnssmocap.models.rotations import quat_conj, quat_exp, quat_mul, quat_normalize, quat_to_matrix, rot_z
@@ -70,7 +71,7 @@ def smooth_track(t_fix: np.ndarray, p_fix: np.ndarray, t_out: np.ndarray, sigma_
     t_fix = np.asarray(t_fix, dtype=float)
     p_fix = np.asarray(p_fix, dtype=float)
     tq = np.clip(t_out, t_fix[0], t_fix[-1])
-    raw = np.column_stack([np.interp(tq, t_fix, p_fix[:, i]) for i in range(3)])
+    raw = interp_rows(tq, t_fix, p_fix)
     if len(t_out) < 3:
         return raw
     dt = float(np.median(np.diff(t_out)))

@@ -49,8 +49,20 @@ def convert_frame(p_L: np.ndarray, ref_from, ref_to) -> np.ndarray:
     return np.column_stack([e, n, u])
 
 
-def _interp_rows(t_q, t, y):
+def interp_rows(t_q, t, y):
+    """Each column of ``y`` (sampled at ``t``) linearly interpolated at ``t_q``."""
     return np.column_stack([np.interp(t_q, t, y[:, i]) for i in range(y.shape[1])])
+
+
+def antenna_track(result, gnss) -> np.ndarray:
+    """Estimated antenna position (K,3) in the result's L: p_B + R_LB r_B on its segment (the
+    pelvis, without the lever arm, when the result has no such segment)."""
+    seg = gnss.antenna_segment
+    if seg in result.segments:
+        s = result.segments[seg]
+        return s["p_L"] + np.einsum("kij,j->ki", quat_to_matrix(s["q_LB"]), np.asarray(gnss.lever_arm_B_m, dtype=float))
+    name = "pelvis" if "pelvis" in result.segments else next(iter(result.segments))
+    return result.segments[name]["p_L"]
 
 
 def _nearest(t_q, t):
@@ -113,7 +125,7 @@ def compute_metrics(result, session=None) -> dict:
     ref_truth = session.reference or result.reference
     if "pelvis" in segs and "pelvis" in tr.segments:
         p_est = convert_frame(segs["pelvis"]["p_L"], result.reference, ref_truth)
-        p_true = _interp_rows(t, tr.t_s, tr.segments["pelvis"].p_L)
+        p_true = interp_rows(t, tr.t_s, tr.segments["pelvis"].p_L)
         e = p_est - p_true
         eh = np.linalg.norm(e[:, :2], axis=1)
         out["pelvis_rmse_h_m"] = _rmse(eh)

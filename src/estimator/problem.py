@@ -255,7 +255,7 @@ def _sensor_leg_length_fun() -> ca.Function:
 
 def _with_scale_param(fun: ca.Function) -> ca.Function:
     """``(z, [theta, c]) -> r(z, theta)``: a stage residual whose theta has one more entry, the
-    robust loss scale c (used by the assembly's robust stage kind, ``assembly._robust_rho``)."""
+    robust loss scale c (used by the assembly's robust stage kind, ``assembly.robust_rho``)."""
     key = ("scale", id(fun))
     hit = _FUN_CACHE.get(key)
     if hit is not None and hit[0] is fun:
@@ -310,9 +310,6 @@ class Problem:
         var_idx = np.asarray(var_idx, dtype=np.int64)
         par_idx = self.params.add(name, var_idx.shape[0], width)
         self.stages.append(Stage(name, term, kind, fun, var_idx, par_idx, lbg, ubg, loss=loss))
-
-    def _add_gnss(self, name: str, fun: ca.Function, z) -> None:
-        self._add_robust(name, fun, z, self.spec.gnss_loss)
 
     def _add_robust(self, name: str, fun: ca.Function, z, loss: str) -> None:
         """A stage that is plain least squares (``loss`` none), or a robust stage whose theta
@@ -396,12 +393,12 @@ class Problem:
             f = _wrap_model("gnss_position", "gnss_position", ("p_S", "v_S", "q_LS", "bw"),
                             ("omega_meas", "l_S", "dt", "y", "sig_hor", "sig_vert"), flag=True)
             z = np.hstack([L.idx(a, "p"), L.idx(a, "v"), L.idx(a, "q"), L.idx(a, "bw")])
-            self._add_gnss("gnss_position", f, z)
+            self._add_robust("gnss_position", f, z, sp.gnss_loss)
         if a is not None and t.gnss_velocity:
             f = _wrap_model("gnss_velocity", "gnss_velocity", ("v_S", "q_LS", "bw"),
                             ("omega_meas", "l_S", "y_v", "sig_speed"), flag=True)
             z = np.hstack([L.idx(a, "v"), L.idx(a, "q"), L.idx(a, "bw")])
-            self._add_gnss("gnss_velocity", f, z)
+            self._add_robust("gnss_velocity", f, z, sp.gnss_loss)
 
     # -- parameters ------------------------------------------------------------------------
     def parameters(
@@ -542,7 +539,7 @@ class Problem:
             yv[li[vv]] = g.v_L[m][vv]
             ss[li] = g.sigma_speed_mps[m]
         if rejected is not None and len(rejected):
-            loc = np.asarray(sorted(rejected), dtype=np.int64) - ks[0]
+            loc = np.fromiter(rejected, np.int64, len(rejected)) - ks[0]
             loc = loc[(loc >= 0) & (loc < n)]
             pos_flag[loc] = 0.0
             vel_flag[loc] = 0.0

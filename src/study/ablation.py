@@ -360,19 +360,6 @@ def _rms(x: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else None
 
 
-def antenna_track(result, gnss) -> np.ndarray:
-    """Estimated antenna position (K,3) in the result's L: p_B + R_LB r_B on its segment (the
-    pelvis, without the lever arm, when the result has no such segment)."""
-    from gnssmocap.models.rotations import quat_to_matrix
-
-    seg = gnss.antenna_segment
-    if seg in result.segments:
-        s = result.segments[seg]
-        return s["p_L"] + np.einsum("kij,j->ki", quat_to_matrix(s["q_LB"]), np.asarray(gnss.lever_arm_B_m, dtype=float))
-    name = "pelvis" if "pelvis" in result.segments else next(iter(result.segments))
-    return result.segments[name]["p_L"]
-
-
 def study_metrics(result, session) -> dict[str, float | None]:
     """Metrics beyond SPEC section 7 that an ablation needs (None where they do not apply).
 
@@ -388,22 +375,19 @@ def study_metrics(result, session) -> dict[str, float | None]:
       ``EARLY_WINDOW_S`` seconds of motion and after them (thesis 4.2.2: the contacts matter
       most in the first seconds).
     """
-    from gnssmocap.estimator.metrics import convert_frame
+    from gnssmocap.estimator.gnss_prep import geodetic_to_enu, valid_fix_mask
+    from gnssmocap.estimator.metrics import antenna_track, convert_frame, interp_rows
 
     out: dict[str, float | None] = {k: None for k in STUDY_METRICS}
     t = result.t_s
     g = session.gnss
     if g is not None and len(g):
-        import pymap3d
-
         tg = np.asarray(g.t_s, dtype=float) + session.clock_offset(g.clock)
-        ok = (np.asarray(g.fix_quality) > 0) & (tg >= t[0]) & (tg <= t[-1])
+        ok = valid_fix_mask(g) & (tg >= t[0]) & (tg <= t[-1])
         if ok.any():
-            ref = result.reference
-            e, n, u = pymap3d.geodetic2enu(g.lat_deg[ok], g.lon_deg[ok], g.height_m[ok], ref.lat_deg, ref.lon_deg, ref.height_m)
-            y = np.column_stack([e, n, u])
+            y = geodetic_to_enu(g.lat_deg[ok], g.lon_deg[ok], g.height_m[ok], result.reference)
             a = antenna_track(result, g)
-            a_at = np.column_stack([np.interp(tg[ok], t, a[:, i]) for i in range(3)])
+            a_at = interp_rows(tg[ok], t, a)
             d = a_at - y
             out["gnss_rms_h_m"] = _rms(np.linalg.norm(d[:, :2], axis=1))
             out["gnss_rms_v_m"] = _rms(d[:, 2])
@@ -413,7 +397,7 @@ def study_metrics(result, session) -> dict[str, float | None]:
         still_end = next((b for a_, b, lab in tr.phases if lab == "still"), t[0])
         ref_truth = session.reference or result.reference
         p = convert_frame(result.segments["pelvis"]["p_L"], result.reference, ref_truth)
-        pt = np.column_stack([np.interp(t, tr.t_s, tr.segments["pelvis"].p_L[:, i]) for i in range(3)])
+        pt = interp_rows(t, tr.t_s, tr.segments["pelvis"].p_L)
         eh = np.linalg.norm((p - pt)[:, :2], axis=1)
         early = (t >= still_end) & (t < still_end + EARLY_WINDOW_S)
         late = t >= still_end + EARLY_WINDOW_S
