@@ -31,7 +31,6 @@ The session files and result files go to ``--out``/work (git-ignored). Nothing i
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import time
 from pathlib import Path
@@ -125,20 +124,6 @@ def findings_markdown(checks: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _read_csv(path: Path) -> list[dict]:
-    def num(v):
-        if v == "":
-            return None
-        try:
-            return float(v)
-        except ValueError:
-            return v
-
-    with open(path, newline="") as fh:
-        return [{k: (num(v) if k not in KEYS and k not in ("session", "solver_status", "result_path") else v)
-                 for k, v in r.items()} for r in csv.DictReader(fh)]
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/out/ablation")
@@ -165,13 +150,13 @@ def main() -> int:
     study = ablate(sessions, GRID, work, workers=args.workers, dask_address=args.dask, any_code=args.any_code)
     for name in ("ablation.csv", "summary.md"):
         (out / name).write_text((work / name).read_text())
-    rows = _read_csv(work / "ablation.csv")
+    rows = list(study.rows)
     n_failed, n_nc = study.n_failed, study.n_not_converged
     if args.heading_error:
         hwork = out / "work-heading"
         hs = _session(hwork, f"walking-heading{args.heading_error:g}", mag_declination_deg=args.heading_error, **walk_kw)
         hstudy = ablate([hs], HEADING_GRID, hwork, workers=args.workers, dask_address=args.dask, any_code=args.any_code)
-        rows += _read_csv(hwork / "ablation.csv")
+        rows += hstudy.rows
         n_failed += hstudy.n_failed
         n_nc += hstudy.n_not_converged
     wall = time.perf_counter() - t0

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -168,38 +167,34 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    with tempfile.TemporaryDirectory() as td:
-        for spec in args.noise:
-            noise, model = _noise(spec)
-            for seed in args.seeds:
-                path = Path(td) / f"bike_{spec.replace(':', '_')}_{seed}.h5"
-                cfg = SimConfig(scenario="biking", seed=seed, duration_s=args.duration, gnss_noise=noise)
-                api.save_session(simulate(replace(cfg, gnss=model)), path)
-                s = api.load_session(path)
-                ecfg = api.EstimatorConfig().with_terms(contacts=False)
-                sm = api.estimate(s, ecfg)
-                fi = api.estimate(s, ecfg.replace(solver="filter", window=args.window))
-                t = sm.t_s
-                t0 = float(t[0])
-                idx = np.clip(np.searchsorted(s.truth.t_s, t - 1e-9), 0, len(s.truth.t_s) - 1)
-                p_true = s.truth.segments["pelvis"].p_L[idx]
-                ours = _gap(fi.segments["pelvis"].p_L, sm.segments["pelvis"].p_L, t, t0)
-                ref = reference_pair(s, model, noise)
-                row = {"noise": spec, "seed": seed, "ours": ours,
-                       "ours_filter_rmse_h_m": _rmse_h(fi.segments["pelvis"].p_L, p_true),
-                       "ours_smoother_rmse_h_m": _rmse_h(sm.segments["pelvis"].p_L, p_true),
-                       "filter_converged": bool(fi.stats.converged)}
-                for kind in ("white", "gm"):
-                    f, sm_ = ref[kind]
-                    fk, sk = f[idx], sm_[idx]
-                    pad = np.zeros((len(idx), 1))
-                    row[f"ref_{kind}"] = _gap(np.hstack([fk, pad]), np.hstack([sk, pad]), t, t0)
-                    row[f"ref_{kind}_filter_rmse_h_m"] = _rmse_h(np.hstack([fk, pad]), np.hstack([ref["truth"][idx], pad]))
-                    row[f"ref_{kind}_smoother_rmse_h_m"] = _rmse_h(np.hstack([sk, pad]), np.hstack([ref["truth"][idx], pad]))
-                rows.append(row)
-                print(f"{spec:>15} seed {seed}: gap ours {ours['rms_m']:.2f}/{ours['max_m']:.2f} m, "
-                      f"ref white {row['ref_white']['rms_m']:.2f}/{row['ref_white']['max_m']:.2f} m, "
-                      f"ref gm {row['ref_gm']['rms_m']:.2f}/{row['ref_gm']['max_m']:.2f} m (RMS/max)", flush=True)
+    for spec in args.noise:
+        noise, model = _noise(spec)
+        for seed in args.seeds:
+            cfg = SimConfig(scenario="biking", seed=seed, duration_s=args.duration, gnss_noise=noise)
+            s = simulate(replace(cfg, gnss=model))
+            ecfg = api.EstimatorConfig().with_terms(contacts=False)
+            sm = api.estimate(s, ecfg)
+            fi = api.estimate(s, ecfg.replace(solver="filter", window=args.window))
+            t = sm.t_s
+            t0 = float(t[0])
+            idx = np.clip(np.searchsorted(s.truth.t_s, t - 1e-9), 0, len(s.truth.t_s) - 1)
+            p_true = s.truth.segments["pelvis"].p_L[idx]
+            ours = _gap(fi.segments["pelvis"].p_L, sm.segments["pelvis"].p_L, t, t0)
+            ref = reference_pair(s, model, noise)
+            row = {"noise": spec, "seed": seed, "ours": ours,
+                   "ours_filter_rmse_h_m": _rmse_h(fi.segments["pelvis"].p_L, p_true),
+                   "ours_smoother_rmse_h_m": _rmse_h(sm.segments["pelvis"].p_L, p_true),
+                   "filter_converged": bool(fi.stats.converged)}
+            for kind in ("white", "gm"):
+                f, sm_ = ref[kind]
+                fk, sk = f[idx], sm_[idx]
+                row[f"ref_{kind}"] = _gap(fk, sk, t, t0)
+                row[f"ref_{kind}_filter_rmse_h_m"] = _rmse_h(fk, ref["truth"][idx])
+                row[f"ref_{kind}_smoother_rmse_h_m"] = _rmse_h(sk, ref["truth"][idx])
+            rows.append(row)
+            print(f"{spec:>15} seed {seed}: gap ours {ours['rms_m']:.2f}/{ours['max_m']:.2f} m, "
+                  f"ref white {row['ref_white']['rms_m']:.2f}/{row['ref_white']['max_m']:.2f} m, "
+                  f"ref gm {row['ref_gm']['rms_m']:.2f}/{row['ref_gm']['max_m']:.2f} m (RMS/max)", flush=True)
     (out / "filter_gap.json").write_text(json.dumps({"duration_s": args.duration, "window": args.window, "rows": rows}, indent=2))
     md = ["# Filter vs smoother while biking: our gap and the optimal linear-Gaussian pair's", "",
           f"biking {args.duration:g} s, GNSS, no contacts, filter window {args.window}; horizontal pelvis (ours) / "

@@ -51,9 +51,9 @@ def _outlier_k(session) -> set:
 
 def outliers(tmp: Path, skip_filter: bool) -> dict:
     out = {}
-    for scen, kw in (("walking", {}), ("biking", {})):
-        clean = simulate(SimConfig(scenario=scen, seed=21, **kw))
-        dirty = simulate(SimConfig(scenario=scen, seed=21, gnss_outlier_fraction=0.05, **kw))
+    for scen in ("walking", "biking"):
+        clean = simulate(SimConfig(scenario=scen, seed=21))
+        dirty = simulate(SimConfig(scenario=scen, seed=21, gnss_outlier_fraction=0.05))
         truth_k = _outlier_k(dirty)
         for solver in ("smoother",) + (() if skip_filter else ("filter",)):
             base = api.EstimatorConfig(solver=solver)

@@ -120,15 +120,20 @@ def stage_functions(d) -> list[ca.Function]:
     return funs
 
 
+def hash_functions(h, funs: list[ca.Function]):
+    """Feed the functions' names and serialised expression graphs into the hash ``h``."""
+    for f in funs:
+        h.update(f.name().encode())
+        h.update(f.serialize().encode())
+    return h
+
+
 def stage_key(funs: list[ca.Function], opts: CodegenOptions) -> str:
     h = hashlib.sha256()
     h.update(f"casadi {ca.__version__}\n".encode())
     comp = opts.resolved_compiler()
     h.update(f"{comp} {compiler_version(comp)} {' '.join(opts.flags)}\n".encode())
-    for f in funs:
-        h.update(f.name().encode())
-        h.update(f.serialize().encode())
-    return h.hexdigest()[:24]
+    return hash_functions(h, funs).hexdigest()[:24]
 
 
 def _lib_name(key: str) -> str:

@@ -37,7 +37,7 @@ import casadi as ca
 import numpy as np
 
 from gnssmocap.errors import InputError
-from gnssmocap.estimator.codegen import CodegenOptions, compile_c, compiler_version, generate_c, stage_functions
+from gnssmocap.estimator.codegen import CodegenOptions, compile_c, compiler_version, generate_c, hash_functions, stage_functions
 
 FORMAT = "gnssmocap-solver"
 FORMAT_VERSION = 1
@@ -54,11 +54,7 @@ UNITS = {"p": ("m", "position of the sensor in L (local ENU)"),
 
 def stage_hash(funs: list[ca.Function]) -> str:
     """The structure of one stage: SHA-256 of its functions' serialised expression graphs."""
-    h = hashlib.sha256()
-    for f in funs:
-        h.update(f.name().encode())
-        h.update(f.serialize().encode())
-    return h.hexdigest()
+    return hash_functions(hashlib.sha256(), funs).hexdigest()
 
 
 def _renamed(f: ca.Function, name: str) -> ca.Function:
@@ -211,11 +207,12 @@ def export_solver(cfg, sensors: dict[str, str], chain: str, has_gnss: bool, ante
                          extra=("-L" + str(tmp), "-lgnssmocap_solver", "-Wl,-rpath,$ORIGIN"))
         stages_m = []
         nlp = main.nlp
+        in_bin = {x.stage.name for x in nlp.derivs}
         for stage, d, fs, h in entries:
             row = {"name": stage.name, "term": stage.term, "kind": stage.kind, "n_z": int(stage.var_idx.shape[1]),
                    "n_theta": int(stage.par_idx.shape[1]), "n_out": int(stage.n_out),
                    "functions": [f"gm_{f.name()}" for f in fs], "hash": h,
-                   "in_problem_bin": stage.name in {x.stage.name for x in nlp.derivs}}
+                   "in_problem_bin": stage.name in in_bin}
             if stage.kind == "constraint":
                 row["lbg"] = [float(v) for v in stage.lbg]
                 row["ubg"] = [float(v) for v in stage.ubg]
