@@ -111,3 +111,18 @@ def test_constant_unknowns_as_a_bordered_block():
     assert np.max(np.abs(x_i - x_g)) < 1e-6
     assert np.max(np.abs(x_g[-2:] - [0.3, -0.2])) < 0.1  # the offset is estimated, not left at 0
     assert st_g.max_violation < 1e-10
+
+
+def test_no_progress_lines_unless_asked(capfd):
+    """The backend printed its progress line on stderr even when the caller asked for none (the
+    smoother passes its callback with ``show=False``): the benchmarks' and the API's quiet runs."""
+    from gnssmocap.estimator.solve import _Progress
+
+    nlp, p, x0 = _toy(40)
+    opts = SolverOptions(tol=1e-10, backend="gauss-newton")
+    for show in (False, True):
+        cb = _Progress(nlp.n_x, nlp.n_g, nlp.n_p, "toy", nlp.lbg, nlp.ubg, show=show)
+        _, _, _, st = run(make_solver(nlp, opts, callback=cb), nlp, x0, p)
+        assert st.converged
+        err = capfd.readouterr().err
+        assert ("toy: iter" in err) == show, err

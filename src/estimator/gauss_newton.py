@@ -180,6 +180,7 @@ class GaussNewtonSolver:
         deadline = t0 + opt.max_time_s if opt.max_time_s else None
         f = np.nan
         obj_scale = None
+        show = self.callback is not None and getattr(self.callback, "show", True)
         while True:
             ta = time.perf_counter()
             f, grad = self.f_grad(x, p)
@@ -194,7 +195,7 @@ class GaussNewtonSolver:
             s_d = max(S_MAX, float(np.sum(np.abs(lam))) / max(m, 1)) / S_MAX
             stat = float(np.max(np.abs(dual), initial=0.0))
             viol = float(np.max(np.abs(g), initial=0.0))
-            if self.callback is not None and time.perf_counter() - last_print >= 0.5:
+            if show and time.perf_counter() - last_print >= 0.5:
                 last_print = time.perf_counter()
                 print(f"\r{self.callback.label}: iter {it:4d}  cost {f:.6e}  infeasibility {viol:.2e}  "
                       f"{last_print - t0:6.1f} s", end="", file=sys.stderr, flush=True)
@@ -243,6 +244,7 @@ class GaussNewtonSolver:
             alpha = 1.0
             ok = False
             ta = time.perf_counter()
+            t_soc = 0.0
             for ls in range(30):
                 xt = x + alpha * dx
                 phi, _, _ = self._merit(xt, p, mu)
@@ -255,13 +257,15 @@ class GaussNewtonSolver:
                     # curvature (unit quaternions, joints) is pulled back onto them, which
                     # avoids the Maratos effect's short steps
                     g_t = np.asarray(self.g_val(xt, p)).ravel() - rhs_g
+                    tb = time.perf_counter()
                     x_soc = xt + kkt(np.concatenate([np.zeros(n), -g_t]))[:n]
+                    t_soc += time.perf_counter() - tb  # linear algebra, not function time
                     phi_soc, _, _ = self._merit(x_soc, p, mu)
                     if phi_soc <= phi0 + 1e-4 * d_phi:
                         xt, ok = x_soc, True
                         break
                 alpha *= 0.5
-            t_fun += time.perf_counter() - ta
+            t_fun += time.perf_counter() - ta - t_soc
             it += 1
             if not ok:
                 # no decrease of the merit function along a descent direction: at the level of
@@ -276,7 +280,7 @@ class GaussNewtonSolver:
             if alpha < 1e-6 and stat <= opt.acceptable_tol * s_d and viol <= opt.constr_viol_tol:
                 status = "Solved_To_Acceptable_Level"  # steps at the level of rounding
                 break
-        if self.callback is not None and last_print:
+        if show and last_print:
             print(file=sys.stderr)
         wall = time.perf_counter() - t0
         return x, lam, {
