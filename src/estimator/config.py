@@ -239,6 +239,11 @@ class SolverOptions:
     backend: str = "ipopt"
     codegen: bool = True
     print_level: int = 0
+    #: the smoother's first (least-squares) pass, when the robust zero-velocity pass may follow
+    #: it, is solved to this scaled tolerance only (IPOPT; constraints to 1e-6): it serves to
+    #: find the zero-velocity outliers, and the robust pass or, when there are none, a pass at
+    #: ``tol`` from it finishes the solve. 0: the first pass at ``tol`` (docs/solver.md)
+    first_pass_tol: float = 0.0
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -253,6 +258,8 @@ class SolverOptions:
         _choice("solver_options.linear_solver", self.linear_solver, LINEAR_SOLVERS)
         if not (self.neg_curv_test_tol >= 0):
             raise InputError(f"solver_options.neg_curv_test_tol must be >= 0, got {self.neg_curv_test_tol}")
+        if not (self.first_pass_tol >= 0):
+            raise InputError(f"solver_options.first_pass_tol must be >= 0 (0: off), got {self.first_pass_tol}")
         if self.mumps_mem_percent < 1:
             raise InputError(f"solver_options.mumps_mem_percent must be >= 1, got {self.mumps_mem_percent}")
 

@@ -364,12 +364,12 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     bounds = (calibration.variable_bounds(problem, cfg) if spec.calibrated and cfg.solver_options.backend == "ipopt"
               else None)
 
-    def solve(x_start, lam=None):
+    def solve(x_start, lam=None, with_solver=None):
         cb.new_pass(sum(st.iterations for st in passes))
         kw = {} if lam is None else {"lam_g0": lam[0], "lam_x0": lam[1]}
         if bounds is not None:
             kw.update(lbx=bounds[0], ubx=bounds[1])
-        out = run(solver, problem.nlp, x_start, p, **kw)
+        out = run(with_solver or solver, problem.nlp, x_start, p, **kw)
         passes.append(out[3])
         if interrupt.requested() is not None:
             x_last = cb.x if cb.x is not None else out[0]
@@ -378,13 +378,24 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             raise interrupt.Interrupted(interrupt.requested(), partial)
         return out
 
-    x, lam_g, lam_x, _ = solve(x0)
+    robust_may_follow = (cfg.robust.contacts == "on" and cfg.robust.loss != "none" and spec.contacts_loss == "none"
+                         and "contacts" in problem.params.names())
+    so = cfg.solver_options
+    if robust_may_follow and so.backend == "ipopt" and so.first_pass_tol > so.tol:
+        # the least-squares pass only has to show the zero-velocity outliers: solved loosely
+        # (IPOPT's absolute dual tolerance off), finished by the robust pass or at ``tol`` below
+        loose = replace(so, tol=so.first_pass_tol, acceptable_tol=max(so.acceptable_tol, so.first_pass_tol),
+                        constr_viol_tol=max(so.constr_viol_tol, 1e-6), ipopt={"dual_inf_tol": 1e20, **so.ipopt})
+        x, lam_g, lam_x, _ = solve(x0, with_solver=make_solver(problem.nlp, loose, "smoother", callback=cb))
+        loose_first = True
+    else:
+        x, lam_g, lam_x, _ = solve(x0)
+        loose_first = False
     # robust zero-velocity updates, graduated: from the least-squares solution, and only when it
     # leaves a stance it cannot honour (a foot flagged at rest while it moves). Further passes
     # only follow a converged one: judging residuals at an unfinished iterate says nothing, and a
     # limit the user set (max_iter, the time limit) is kept
-    if (cfg.robust.contacts == "on" and cfg.robust.loss != "none" and spec.contacts_loss == "none"
-            and "contacts" in problem.params.names() and passes[-1].converged):
+    if robust_may_follow and passes[-1].converged:
         bad = contact_outliers(problem, x, p, cfg)
         if len(bad):
             worst = max(bad, key=lambda b: b[2])
@@ -401,6 +412,9 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             cb.finish()
             solver, cb = new_solver(problem)
             x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
+            loose_first = False
+    if loose_first and passes[-1].converged:  # no robust pass: the least-squares one finished at tol
+        x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     # outliers: epochs beyond the chi-square gate at the (robust) solution, judged against
     # their neighbours (no cascade), are removed and the problem solved once more, warm-started
     rej_k, rej_chi, readmitted = (gnss_outliers(problem, x, p, cfg, pre.t_s) if passes[-1].converged
