@@ -1,6 +1,8 @@
 """``solver_options.first_pass_tol``: the smoother's least-squares pass solved loosely when the
 robust zero-velocity pass may follow it reaches the same optimum as the default."""
 
+from dataclasses import replace
+
 import pytest
 
 from gnssmocap import api
@@ -27,3 +29,18 @@ def test_same_optimum_as_the_default():
     assert abs(loose.stats.cost - ref.stats.cost) <= 1e-6 * abs(ref.stats.cost)
     dp = max(float(abs(ref.sensors[k].p_L - loose.sensors[k].p_L).max()) for k in ref.sensors)
     assert dp < 1e-3
+
+
+@pytest.mark.slow
+def test_graduated_gnss_loss_ends_robust():
+    """``robust.gnss_graduated``: a least-squares pass, then the robust GNSS loss from its
+    solution; the estimate is of the robust problem (its cost differs from the least-squares one)."""
+    s = simulate(SimConfig(scenario="biking", seed=5, still_s=3.0, duration_s=32.0))
+    base = EstimatorConfig().with_terms(contacts=False)
+    ref = api.estimate(s, base, codegen=False)
+    grad = api.estimate(s, base.replace(robust=replace(base.robust, gnss_graduated=True)), codegen=False)
+    assert ref.converged and grad.converged, (ref.stats.status, grad.stats.status)
+    assert len(grad.stats.extra["passes"]) >= 2
+    assert any("robust.gnss_graduated" in line for line in grad.log)
+    # the same robust problem at the end: its optimum, within the non-convex loss' tolerance
+    assert abs(grad.stats.cost - ref.stats.cost) <= 1e-4 * abs(ref.stats.cost)

@@ -333,6 +333,11 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     spec = make_spec(sensor_segments, chain, len(pre.t_s), cfg, has_gnss, antenna_segment,
                      height_pairs=stance_height_pairs(pre, feet), arrival_prior=arrival is not None,
                      departure_prior=departure is not None)
+    # graduated robust GNSS (``robust.gnss_graduated``): least squares first, the loss from its solution
+    gnss_loss_final = spec.gnss_loss
+    gnss_graduated = cfg.robust.gnss_graduated and spec.gnss_loss != "none" and spec.terms.gnss_position and has_gnss
+    if gnss_graduated:
+        spec = replace(spec, gnss_loss="none")
     problem, cg_report = prepare_problem(spec, codegen)
     l_S = antenna_lever_arm(session, pre, spec, cfg)
     problem.set_lever_arm(l_S)
@@ -395,6 +400,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     # leaves a stance it cannot honour (a foot flagged at rest while it moves). Further passes
     # only follow a converged one: judging residuals at an unfinished iterate says nothing, and a
     # limit the user set (max_iter, the time limit) is kept
+    rebuild = False
     if robust_may_follow and passes[-1].converged:
         bad = contact_outliers(problem, x, p, cfg)
         if len(bad):
@@ -404,15 +410,21 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 f"(worst {worst[0]} at {pre.t_s[worst[1]]:.1f} s, chi2 {worst[2]:.0f}): solved again with the "
                 f"{cfg.robust.loss} loss on the zero-velocity updates")
             spec = replace(spec, contacts_loss=cfg.robust.loss)
-            problem, rep = prepare_problem(spec, codegen)
-            cg_report.update(rep)
-            problem.set_lever_arm(l_S)
-            p = problem.parameters(pre, cfg, dims, init_prior=priors, measured_lengths=measured, arrival=arrival,
-                                   departure=departure)
-            cb.finish()
-            solver, cb = new_solver(problem)
-            x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
-            loose_first = False
+            rebuild = True
+    if gnss_graduated and passes[-1].converged:
+        pre.log.append(f"GNSS: the {gnss_loss_final} loss from the least-squares solution (robust.gnss_graduated)")
+        spec = replace(spec, gnss_loss=gnss_loss_final)
+        rebuild = True
+    if rebuild:
+        problem, rep = prepare_problem(spec, codegen)
+        cg_report.update(rep)
+        problem.set_lever_arm(l_S)
+        p = problem.parameters(pre, cfg, dims, init_prior=priors, measured_lengths=measured, arrival=arrival,
+                               departure=departure)
+        cb.finish()
+        solver, cb = new_solver(problem)
+        x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
+        loose_first = False
     if loose_first and passes[-1].converged:  # no robust pass: the least-squares one finished at tol
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     # outliers: epochs beyond the chi-square gate at the (robust) solution, judged against
