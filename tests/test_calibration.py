@@ -29,14 +29,6 @@ def test_switches_parse_and_validate():
     assert assignments("calibration", "lengths") == ['calibrate.lengths="on"', 'calibrate.mounts="off"']
 
 
-def test_export_refuses_calibration(tmp_path):
-    from gnssmocap.estimator.export import export_solver
-
-    cfg = EstimatorConfig().with_overrides(BOTH)
-    with pytest.raises(InputError, match="calibration"):
-        export_solver(cfg, {"pelvis": "pelvis"}, "none", True, "pelvis", tmp_path / "x", horizon=10)
-
-
 @pytest.fixture(scope="module")
 def ideal_short():
     return api.simulate(ideal_subject=True, scenario="walking", seed=3, still_s=4.0, duration_s=8.0)

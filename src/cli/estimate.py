@@ -113,8 +113,10 @@ def run(args: argparse.Namespace) -> int:
         if args.overrides or args.no_gnss or args.no_contacts or args.joints or args.max_time is not None:
             cfg = build_config(args, base=cfg)
             changed = sorted(k for k, v in cfg.terms.__dict__.items() if getattr(codegen.config.terms, k) != v)
+            changed += sorted(f"calibrate.{k}" for k, v in cfg.calibrate.__dict__.items()
+                              if getattr(codegen.config.calibrate, k) != v)
             if changed or cfg.robust.loss != codegen.config.robust.loss:
-                what = ", ".join(f"terms.{k}" for k in changed) or "robust.loss"
+                what = ", ".join(k if k.startswith("calibrate.") else f"terms.{k}" for k in changed) or "robust.loss"
                 raise InputError(f"the exported solver was built without this change of {what}; its compiled stages "
                                  f"cannot run that problem: export again with these settings", file=args.solver_dir)
     else:

@@ -55,6 +55,16 @@ UNITS = {"p": ("m", "position of the sensor in L (local ENU)"),
 #: per-instant extra states (``layout.Layout``) as the manifest describes them
 EXTRA_UNITS = {"gnss_err": ("m", "GNSS position error of the fix at the instant, in L (gnss.error_model = markov)")}
 
+#: constant extra states (the body calibration's unknowns, ``estimator.calibration``) by name prefix
+CONSTANT_UNITS = {
+    "body": ("m", "segment lengths (calibrate.lengths = on), in the order of 'names'; prior: parameter block length_prior "
+                  "(values, then sigmas)"),
+    "mount": ("rad", "rotation-vector correction phi of the sensor's mount, q_BS = exp(phi) * q_BS0, segment frame "
+                     "(calibrate.mounts = on); prior: parameter block mount_prior (mean, sigma), one row per sensor"),
+    "mount_r": ("m", "position correction dr of the sensor's place on its segment, r_B_S = r0 + dr, segment frame "
+                     "(calibrate.mounts = on); prior: parameter block mount_position_prior (mean, sigma), one row per sensor"),
+}
+
 
 def stage_hash(funs: list[ca.Function]) -> str:
     """The structure of one stage: SHA-256 of its functions' serialised expression graphs."""
@@ -67,12 +77,26 @@ def _renamed(f: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, args, f.call(args), {"cse": True})
 
 
+def _stage_functions(d) -> list[ca.Function]:
+    """The generated functions of one stage, named after the stage (``<stage>_<role>``).
+
+    Stages built from one function share its derivative functions and their names (the
+    calibration's length and mount priors are one quadratic prior); the exported library
+    holds every stage's code under its own stage's name, so no two symbols collide and a
+    stage's hash does not depend on which stage was derived first in a process."""
+    out = []
+    for f in stage_functions(d):
+        name = f"{d.stage.name}_{f.name().rsplit('_', 1)[1]}"
+        out.append(f if f.name() == name else _renamed(f, name))
+    return out
+
+
 def _stage_entries(problems) -> list[tuple]:
     """Unique stages over the problems: (stage, derivs, functions, hash), in first-seen order."""
     seen: dict[str, tuple] = {}
     for prob in problems:
         for d in prob.nlp.derivs:
-            funs = [] if d.stage.kind == "quadratic" else stage_functions(d)
+            funs = [] if d.stage.kind == "quadratic" else _stage_functions(d)
             h = stage_hash(funs) if funs else "quadratic"
             if d.stage.name in seen:
                 if seen[d.stage.name][3] != h:
@@ -134,7 +158,7 @@ extern const long long gm_n_stage_codes;
     return h, c
 
 
-def _layout_manifest(layout, params) -> dict:
+def _layout_manifest(layout, params, calib_lengths: tuple[str, ...] = ()) -> dict:
     per = []
     for s in layout.sensors:
         for f in ("p", "v", "q", "bw"):
@@ -145,12 +169,24 @@ def _layout_manifest(layout, params) -> dict:
         per.append({"extra": name, "offset": int(ii[0]), "size": dim, "unit": EXTRA_UNITS.get(name, ("", ""))[0],
                     "meaning": EXTRA_UNITS.get(name, ("", name))[1]})
     ba = [{"sensor": s, "offset": int(layout.idx(s, "ba")[0]), "size": 3, "unit": UNITS["ba"][0]} for s in layout.sensors]
+    const = []
+    for name, dim in layout.constant_extras:
+        kind, _, sensor = name.partition(".")
+        unit, meaning = CONSTANT_UNITS.get(kind, ("", name))
+        row = {"extra": name, "offset": int(layout.idx_extra(name)[0]), "size": dim, "unit": unit, "meaning": meaning}
+        if sensor:
+            row["sensor"] = sensor
+        if kind == "body":
+            row["names"] = [f"{k}_m" for k in calib_lengths]
+        const.append(row)
     return {
-        "order": "time-major: x[k * stride + offset] for instant k, then the accelerometer biases",
+        "order": "time-major: x[k * stride + offset] for instant k, then the accelerometer biases, then the "
+                 "constant extras (absolute offsets)",
         "n_inst": layout.n_inst,
         "stride": layout.per_step,
         "per_instant": per,
         "ba": ba,
+        "constant_extras": const,
         "params": [{"block": n, "offset": int(params.block(n).ravel()[0]) if params.block(n).size else 0,
                     "n_inst": int(params.block(n).shape[0]), "width": int(params.block(n).shape[1])} for n in params.names()],
     }
@@ -165,12 +201,6 @@ def export_solver(cfg, sensors: dict[str, str], chain: str, has_gnss: bool, ante
 
     if (window is None) == (horizon is None):
         raise InputError("export-solver needs exactly one of --window L (filter) or --horizon N (smoother)")
-    if horizon is not None and cfg.calibrate.any:
-        # the exported assembler and manifest know the sensors' states only, not the body
-        # calibration's constant unknowns (docs/calibration.md)
-        raise InputError("an exported solver cannot carry the body calibration yet; set calibrate.lengths=off "
-                         "and calibrate.mounts=off (the filter, which never calibrates, exports as before)",
-                         field="calibrate")
     if window is not None and window < 1:
         raise InputError(f"--window must be >= 1, got {window}")
     if horizon is not None and horizon < 2:
@@ -248,7 +278,7 @@ def export_solver(cfg, sensors: dict[str, str], chain: str, has_gnss: bool, ante
                           "spec": json.loads(main.spec.key())},
             "problem_bin": {"n_inst": main.spec.n_inst, "arrival_prior": main.spec.arrival_prior},
             "n_x": int(nlp.n_x), "n_p": int(nlp.n_p), "n_g": int(nlp.n_g),
-            "variables": _layout_manifest(main.layout, main.params),
+            "variables": _layout_manifest(main.layout, main.params, main.spec.calib_lengths),
             "constraint_rows": {k: list(v) for k, v in nlp.g_ranges.items()},
             "stages": stages_m,
         }
@@ -326,7 +356,7 @@ class ExportedSolver:
                                  f"(terms, sensor set or GNSS); export again for this session", file=str(self.directory))
             if d.stage.kind == "quadratic":
                 continue
-            funs = stage_functions(d)
+            funs = _stage_functions(d)
             if stage_hash(funs) != row["hash"]:
                 raise InputError(f"stage {name!r} of this problem differs from the exported one (another configuration, "
                                  f"sensor set or gnssmocap version); export again", file=str(self.directory))
@@ -390,6 +420,11 @@ float64 arrays of n_x and n_p values). These are the functions to hand to any NL
 (IPOPT's C interface: eval_f, eval_grad_f, eval_g, eval_jac_g, eval_h). x is laid out
 time-major (`manifest.json` "variables"); p's blocks are listed under "variables.params" and
 are filled from the preprocessed session by `gnssmocap.estimator.problem.Problem.parameters`.
+A smoother exported with the body calibration on (`calibrate.lengths`, `calibrate.mounts`) has
+constant unknowns after the accelerometer biases ("variables.constant_extras": the segment
+lengths `body`, each sensor's mount rotation `mount.<sensor>` and position `mount_r.<sensor>`
+corrections); their priors are the parameter blocks `length_prior`, `mount_prior` and
+`mount_position_prior`, and the solution's values are read from x at those offsets.
 
 ## From Python
 
