@@ -3,6 +3,7 @@
     nice -n 10 python benchmarks/calibration.py [--seeds 0-9] [--duration 80] [--cases off,lengths,mounts,both,ideal]
                                                 [--out benchmarks/out] [--real ../shared/data/real/imu]
                                                 [--skip-sim] [--skip-real] [--fresh]
+                                                [--gnss-noise correlated|white] [--set KEY=VALUE ...]
 
 Per seed, one realistic simulated walk (``gnssmocap simulate --scenario walking --seed N``:
 the subject's own lengths, an imperfect N-pose, no true mounts) estimated by the smoother
@@ -19,6 +20,12 @@ perfect N-pose, the true mounts given; calibration off), the reference of "pelvi
 ``/truth/body``) and posterior sigma, knee/hip flexion, pelvis heading and position RMSE
 (SPEC section 7 metrics, ``gnssmocap evaluate``; 3-D = sqrt(h^2 + v^2)), iterations, wall
 time (build incl. any compile of generated code, solve, posterior covariance).
+
+``--gnss-noise white`` simulates white GNSS errors instead of the simulator's default
+Gauss-Markov ones (``gnssmocap simulate --gnss-noise``), which the estimator's default GNSS
+model assumes; ``--set KEY=VALUE`` (repeatable) adds an estimator override to every case (e.g.
+``gnss.error_model=markov``). Either writes its own files, ``calibration_<tag>.*`` with the tag
+naming the noise and the overrides, so the default figures stay.
 
 Resumable: every finished (seed, case) is one line of ``calibration.jsonl`` in the output
 directory; a rerun skips those (``--fresh`` starts over). ``calibration.md`` / ``.json``
@@ -64,14 +71,16 @@ def _seeds(text: str) -> list[int]:
     return [int(x) for x in text.split(",")]
 
 
-def run_case(seed: int, case: str, duration: float, tmp: Path) -> dict:
+def run_case(seed: int, case: str, duration: float, tmp: Path, gnss_noise: str = "correlated",
+             extra_sets: tuple[str, ...] = ()) -> dict:
     ideal, sets = CASES[case]
-    sp = tmp / f"{'ideal' if ideal else 'realistic'}-{seed}.h5"
+    sp = tmp / f"{'ideal' if ideal else 'realistic'}-{gnss_noise}-{seed}.h5"
     if not sp.exists():
-        api.save_session(api.simulate(scenario="walking", seed=seed, duration_s=duration, ideal_subject=ideal), sp)
+        api.save_session(api.simulate(scenario="walking", seed=seed, duration_s=duration, ideal_subject=ideal,
+                                      gnss_noise=gnss_noise), sp)
     s = api.load_session(sp)
     t0 = time.perf_counter()
-    est = api.estimate(s, api.EstimatorConfig().with_overrides(sets))
+    est = api.estimate(s, api.EstimatorConfig().with_overrides([*sets, *extra_sets]))
     wall = time.perf_counter() - t0
     rp = tmp / f"{seed}-{case}.h5"
     api.save_result(est, rp, overwrite=True)
@@ -138,10 +147,12 @@ def _npose_tilt_deg(seed: int, duration: float) -> float:
     return float(np.degrees(subject(SimConfig(scenario="walking", seed=seed, duration_s=duration))[1].pelvis_pitch))
 
 
-def markdown(runs: list[dict], real: list[dict], machine: str) -> str:
+def markdown(runs: list[dict], real: list[dict], machine: str, gnss_noise: str = "correlated",
+             extra_sets: tuple[str, ...] = ()) -> str:
     seeds = sorted({r["seed"] for r in runs})
     L = ["# Body calibration (benchmarks/calibration.py)", "",
-         f"Machine: {machine}; walking, seeds {seeds}; smoother defaults otherwise. Realistic subject: own lengths, "
+         f"Machine: {machine}; walking, seeds {seeds}; simulated GNSS errors {gnss_noise}; smoother defaults otherwise"
+         + (f" except {', '.join(extra_sets)}" if extra_sets else "") + ". Realistic subject: own lengths, "
          "imperfect N-pose, mounts calibrated from it. Each cell: median over the seeds / worst seed.", ""]
     if runs:
         L += ["| case | seeds | pelvis RMSE h (m) | 3-D (m) | heading (deg) | knee flex (deg) | hip flex (deg) | "
@@ -211,13 +222,21 @@ def main() -> None:
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--fresh", action="store_true", help="forget the finished runs of calibration.jsonl")
+    ap.add_argument("--gnss-noise", default="correlated", choices=("correlated", "white"),
+                    help="simulated GNSS errors (gnssmocap simulate --gnss-noise; default correlated)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="an estimator override added to every case (repeatable)")
     args = ap.parse_args()
     cases = [c for c in args.cases.split(",") if c]
     bad = [c for c in cases if c not in CASES]
     if bad:
         ap.error(f"--cases: unknown {bad}; choose from {list(CASES)}")
     args.out.mkdir(parents=True, exist_ok=True)
-    jl = args.out / "calibration.jsonl"
+    sets = tuple(args.sets)
+    tag = "_".join(([] if args.gnss_noise == "correlated" else [args.gnss_noise])
+                   + [x.replace("=", "-").replace(".", "-") for x in sets])
+    stem = "calibration" + (f"_{tag}" if tag else "")
+    jl = args.out / f"{stem}.jsonl"
     if args.fresh and jl.exists():
         jl.unlink()
     machine = f"{platform.machine()} {platform.python_version()}"
@@ -235,21 +254,22 @@ def main() -> None:
                 for case in cases:
                     if any(r["seed"] == seed and r["case"] == case for r in load()):
                         continue
-                    row = run_case(seed, case, args.duration, Path(tmp))
-                    row["duration_s"] = args.duration
+                    row = run_case(seed, case, args.duration, Path(tmp), args.gnss_noise, sets)
+                    row.update(duration_s=args.duration, gnss_noise=args.gnss_noise, sets=list(sets))
                     with jl.open("a") as f:
                         f.write(json.dumps(row, default=float) + "\n")
-                    (args.out / "calibration.md").write_text(markdown(load(), real, machine))
+                    (args.out / f"{stem}.md").write_text(markdown(load(), real, machine, args.gnss_noise, sets))
     if not args.skip_real:
         real = real_trials(args.real)
         (args.out / "calibration_real.json").write_text(json.dumps(real, indent=1, default=float))
     elif (args.out / "calibration_real.json").exists():
         real = json.loads((args.out / "calibration_real.json").read_text())
     runs = load()
-    (args.out / "calibration.json").write_text(json.dumps({"machine": machine, "duration_s": args.duration, "runs": runs,
-                                                           "real": real}, indent=1, default=float))
-    (args.out / "calibration.md").write_text(markdown(runs, real, machine))
-    print(markdown(runs, real, machine))
+    (args.out / f"{stem}.json").write_text(json.dumps({"machine": machine, "duration_s": args.duration,
+                                                       "gnss_noise": args.gnss_noise, "sets": list(sets), "runs": runs,
+                                                       "real": real}, indent=1, default=float))
+    (args.out / f"{stem}.md").write_text(markdown(runs, real, machine, args.gnss_noise, sets))
+    print(markdown(runs, real, machine, args.gnss_noise, sets))
 
 
 if __name__ == "__main__":
