@@ -217,3 +217,32 @@ def test_mount_bounds_and_priors_per_axis():
     assert calibration.variable_bounds(Problem(make_spec({s: s for s in SEGMENTS}, "full", 4,
                                                          EstimatorConfig().with_overrides(["calibrate.lengths=on"]), True,
                                                          "pelvis")), cfg) is None
+
+
+@pytest.mark.slow
+def test_biking_determines_the_leg_lengths_and_leaves_the_same_axes_unobserved():
+    """Pedalling (no contacts, legs turning about hips and knees): thigh and shank are
+    determined by the data (posterior sigma a few percent of the prior's, estimate on the
+    truth), the hip-joint separation only in part (the pelvis barely turns on the saddle), and
+    given the ordinary 3-deg prior the pelvis pitch about the hip axis and the foot's rotation
+    about the ankle stay at their prior, as in walking (docs/calibration.md, biking)."""
+    s = api.simulate(scenario="biking", seed=1, still_s=10.0, duration_s=40.0)
+    est = api.estimate(s, EstimatorConfig().with_overrides(BOTH + ["sigmas.mount_unobservable_deg=3.0"]))
+    assert est.converged
+    cal = est.stats.extra["calibration"]
+    for k in ("thigh", "shank"):
+        v = cal["lengths"][k]
+        assert v["sigma_m"] < 0.05 * v["prior_sigma_m"], k
+        assert abs(v["estimate_m"] - s.truth.body[f"{k}_m"]) < 3 * v["sigma_m"] + 1e-3, k
+    hs = cal["lengths"]["hip_separation"]
+    assert 0.2 * hs["prior_sigma_m"] < hs["sigma_m"] < 0.8 * hs["prior_sigma_m"]
+    prior = np.deg2rad(3.0)
+    seg = est.sensor_segments
+    pelvis = next(v for k, v in cal["mounts"].items() if seg[k] == "pelvis")
+    assert pelvis["sigma_rad"][1] == pytest.approx(prior, rel=0.1) and abs(pelvis["correction_rad"][1]) < 0.25 * prior
+    assert pelvis["sigma_rad"][0] < 0.5 * prior and pelvis["sigma_rad"][2] < 0.5 * prior
+    for k, v in cal["mounts"].items():
+        if seg[k].startswith("foot"):
+            assert np.allclose(v["sigma_rad"], prior, rtol=0.1), k
+        elif seg[k] != "pelvis":
+            assert max(v["sigma_rad"]) < 0.5 * prior, k
