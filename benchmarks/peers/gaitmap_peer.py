@@ -8,7 +8,7 @@ stream as ``gnssmocap import imu`` made it (``t_s`` uniform (N,), ``acc_S`` m/s^
 displacement (``p[-1] - p[0]``, m, gaitmap's world frame: z up) and the share of samples with
 a ZUPT. Several streams in one process share numba's compilation (~30 s).
 
-    benchmarks/peers/.venv-gaitmap/bin/python benchmarks/peers/gaitmap_peer.py a.npz [b.npz ...] -o out.json
+    benchmarks/peers/.venv-gaitmap/bin/python benchmarks/peers/gaitmap_peer.py a.npz [b.npz ...] -o out.json [--trajectory DIR]
 
 gaitmap 2.6 ``RtsKalman`` defaults (error state: position, velocity, orientation; no sensor
 biases; ZUPT variance 1e-7, velocity error variance 1e6, orientation error variance 0.1;
@@ -33,6 +33,8 @@ def main() -> int:
     ap.add_argument("-o", "--output", required=True)
     ap.add_argument("--level-walking", choices=("on", "off", "both"), default="both")
     ap.add_argument("--still-s", type=float, default=0.5, help="initial still period for the gravity alignment (s)")
+    ap.add_argument("--trajectory", metavar="DIR", help="also write each run's track to DIR/<stream>_<on|off>.npz "
+                    "(p (N,3) m, q_xyzw (N+1,4) sensor-to-world, zupt (M,2) sample ranges)")
     args = ap.parse_args()
 
     import importlib.metadata as md
@@ -58,6 +60,12 @@ def main() -> int:
             zupt = np.zeros(len(t), dtype=bool)
             for s, e in kf.zupts_[["start", "end"]].to_numpy():
                 zupt[int(s):int(e)] = True
+            if args.trajectory:
+                from pathlib import Path
+
+                name = Path(path).stem + ("_on" if level else "_off")
+                np.savez(Path(args.trajectory) / f"{name}.npz", p=p, q_xyzw=kf.orientation_.to_numpy(),
+                         zupt=kf.zupts_[["start", "end"]].to_numpy().astype(np.int64), rate_hz=rate)
             runs.append({
                 "stream": path,
                 "level_walking": level,
