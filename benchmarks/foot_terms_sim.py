@@ -32,6 +32,9 @@ VARIANTS = {
     "turning sigma 0.1 (default)": [],
     "sensor point, constant sigma": ["sigmas.zero_velocity_turn_m=1e-9", 'terms.contact_point="sensor"'],
     "sensor point, turning sigma": ['terms.contact_point="sensor"'],
+    "default": [],
+    "before the foot's still-run bias and the restored weight shift": ["foot_bias_up_from_run=false",
+                                                                        "stance.swing_restores_peeled=false"],
 }
 KEYS = ("foot_track_rmse_m", "pelvis_rmse_h_m", "heading_rmse_deg", "knee_flex_rmse_deg", "hip_flex_rmse_deg")
 

@@ -76,6 +76,9 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     "sensor-point zero velocity": ['terms.contact_point="sensor"'],
     "constant zero-velocity sigma (no turning part)": ["sigmas.zero_velocity_turn_m=1e-9"],
     "rolling-foot detector on": ["stance.rolling_gyr_radps=1.0"],
+    "foot's bias about up from the still interval": ["foot_bias_up_from_run=false"],
+    "weight shift before the first step not restored": ["stance.swing_restores_peeled=false"],
+    "both (the default before them)": ["foot_bias_up_from_run=false", "stance.swing_restores_peeled=false"],
     "none of the foot terms": ['terms.stance_height="off"', 'terms.stance_tilt="off"', 'terms.contact_point="sensor"',
                                "sigmas.zero_velocity_turn_m=1e-9"],
 }
@@ -301,7 +304,7 @@ def main() -> int:
     res: dict = {"stance_config": StanceConfig().__dict__}
     if args.data.is_dir():
         res["xio"] = xio(args.data)
-        res["ipol"] = ipol(args.data)
+        res["ipol"] = ipol(args.data, models=("default", "both (the default before them)", "none of the foot terms"))
     else:
         print(f"no real data at {args.data}: skipped")
     if not args.skip_bike:

@@ -24,3 +24,32 @@ def test_bias_over_a_longer_still_run():
     # slow sway (measured: up to 0.29 deg/s), which is why the default stays short
     assert err["base"].max() < 0.02, err
     assert np.median(err["longer"]) > 2 * np.median(err["base"]), err
+
+
+def test_a_foot_takes_its_bias_about_up_from_its_whole_still_run():
+    """A foot sensor settling after it was put down (a decaying 0.3 deg/s turn about up in its
+    first seconds, like the x-io foot) contaminates the 2-s still interval's mean; the foot's
+    whole still run (``bias_up_from_run="feet"``, the default) reads the bias about up, while
+    the tilt components and every sensor above the ankle (whose standing sway the long run
+    would take in) keep the still interval."""
+    from dataclasses import replace
+
+    s = api.simulate(scenario="walking", seed=2, duration_s=30.0)  # 20 s standing
+    foot = s.imus["foot_r"]
+    t = foot.t_s - foot.t_s[0]
+    up = np.mean(foot.acc_S[t < 2.0], axis=0)
+    up /= np.linalg.norm(up)
+    settle = np.deg2rad(0.3) * np.exp(-t / 1.5)
+    s = replace(s, imus={**s.imus, "foot_r": replace(foot, gyr_S=foot.gyr_S + settle[:, None] * up)})
+    new = preprocess(s, PreprocessConfig())
+    old = preprocess(s, PreprocessConfig(bias_up_from_run="none"))
+    true = s.truth.gyro_bias_S["foot_r"][0]
+    err_up = {k: np.rad2deg(abs((p.increments["foot_r"].bw_lin - true) @ up)) for k, p in (("new", new), ("old", old))}
+    assert err_up["old"] > 0.1, err_up  # the 2-s mean takes in the settling (0.3 * 1.5 / 2 deg/s)
+    assert err_up["new"] < 0.04, err_up  # over the 20-s run it is diluted ten times
+    d = new.increments["foot_r"].bw_lin - old.increments["foot_r"].bw_lin
+    np.testing.assert_allclose(d - (d @ up) * up, 0.0, atol=1e-7)  # tilt components unchanged (up: this 2 s, not the interval)
+    for n in s.imus:
+        if not n.startswith("foot"):
+            np.testing.assert_array_equal(new.increments[n].bw_lin, old.increments[n].bw_lin)
+    assert any("gyro bias foot_r: about up" in line for line in new.log)

@@ -216,6 +216,40 @@ def test_gravity_consistency_leaves_short_runs_alone():
     np.testing.assert_array_equal(detect_stance_samples(s, short), detect_stance_samples(s, StanceConfig(consistency_window_s=0.0)))
 
 
+def _weight_shift_then_step(rate=100.0, seed=4):
+    """Still 5 s, then 1.4 s of a foot shifting its weight (the specific force wobbling about
+    gravity by 0.5 m/s^2 at 3 Hz, the foot staying put), then a 0.5 s swing (5 rad/s), then still."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(9 * rate)) / rate
+    acc = np.tile([0.0, 0.0, 9.81], (len(t), 1)) + 0.02 * rng.standard_normal((len(t), 3))
+    gyr = 0.004 * rng.standard_normal((len(t), 3))
+    shift = (t >= 5.0) & (t < 6.4)
+    acc[shift, 0] += 0.5 * np.sin(2 * np.pi * 3.0 * (t[shift] - 5.0))
+    swing = (t >= 6.4) & (t < 6.9)
+    gyr[swing, 1] += 5.0
+    acc[swing, 0] += 15.0
+    return ImuStream("foot_r", "foot_r", t, acc, gyr), shift, swing
+
+
+def test_weight_shift_before_a_step_is_stance_again():
+    """The gravity-consistency test peels a walking foot's weight shift before its first step
+    (D ~0.35 m/s^2); the swing right after it puts it back (swing_restores_peeled)."""
+    s, shift, swing = _weight_shift_then_step()
+    det = detect_stance_samples(s)
+    off = detect_stance_samples(s, StanceConfig(swing_restores_peeled=False))
+    assert det[s.t_s < 5.0].all() and off[s.t_s < 4.5].all()
+    assert off[shift].mean() < 0.5  # what the test removes
+    # back, up to where SHOE itself ends the run (its window reaches into the swing)
+    assert det[shift & (s.t_s < 6.35)].all()
+    assert not det[swing].any()
+
+
+def test_a_pedal_starting_to_turn_is_not_put_back():
+    """No swing follows a pedal's slow start: the restore leaves the peeled run as it was."""
+    s, _ = _slow_pedal()
+    np.testing.assert_array_equal(detect_stance_samples(s), detect_stance_samples(s, StanceConfig(swing_restores_peeled=False)))
+
+
 def test_rest_gravity_reads_the_scale_error():
     rng = np.random.default_rng(3)
     N = 1000

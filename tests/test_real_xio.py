@@ -1,9 +1,9 @@
 """x-io foot-mounted walk (short_walk.csv, NGIMU, ~400 Hz, closed loop): single-foot tracker drift.
 
 The foot ends where it started, so |p_end - p_start| of the smoothed foot is the drift.
-Measured (``benchmarks/real.py``): 0.261 m 3D, 0.138 m horizontal with the importer's clock
-(x-io: 0.082 m, gaitmap RtsKalman: 0.044 m); every row as a sample at the raw 397.4 Hz
-rows-per-span rate: 0.407 m. Bounds: 0.35 m 3D / 0.25 m horizontal (~1.5 % / 1 % of the
+Measured (``benchmarks/real.py``) before the foot terms: 0.261 m 3D, 0.138 m horizontal with the
+importer's clock (x-io: 0.082 m, gaitmap RtsKalman: 0.044 m); every row as a sample at the raw
+397.4 Hz rows-per-span rate: 0.407 m; today's default 0.046 m 3D, 0.045 m horizontal. Bounds: 0.35 m 3D / 0.25 m horizontal (~1.5 % / 1 % of the
 23.5 m path, a third above what we measure), and the clock comparison by a clear margin.
 """
 
@@ -27,11 +27,11 @@ WALK = REAL / "imu" / "xio_gait_tracking" / "short_walk.csv"
 pytestmark = pytest.mark.skipif(not WALK.is_file(), reason="real data folder ../shared/data/real absent")
 
 
-def _drift(stream: ImuStream):
+def _drift(stream: ImuStream, overrides=()):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         est = api.estimate(Session(imus={"foot_r": stream}, subject=Subject(height_m=1.80)),
-                           api.EstimatorConfig(sensor_set="single_foot_r"))
+                           api.EstimatorConfig(sensor_set="single_foot_r").with_overrides(list(overrides)))
     p = est.sensors["foot_r"].p_L
     return est, np.linalg.norm(p[-1] - p[0]), np.linalg.norm(p[-1, :2] - p[0, :2])
 
@@ -73,3 +73,25 @@ def test_rows_as_samples_at_the_raw_rate_drifts_more(imported):
     _, d3_imp, _ = _drift(imported.stream)
     _, d3_naive, _ = _drift(naive)
     assert d3_naive > 1.3 * d3_imp, (d3_naive, d3_imp)
+
+
+def test_the_weight_shift_before_the_first_step_is_stance(imported):
+    """14.07-15.52 s the foot shifts its weight (4-25 deg/s, f_W wobbling by D ~0.4-0.5 m/s^2):
+    SHOE's stance, peeled by the gravity-consistency test, put back by the swing after it."""
+    from gnssmocap.estimator.stance import StanceConfig, detect_stance_samples
+
+    s = imported.stream
+    t = s.t_s - s.t_s[0]
+    shift = (t > 14.2) & (t < 15.4)
+    assert detect_stance_samples(s)[shift].all()
+    assert not detect_stance_samples(s, StanceConfig(swing_restores_peeled=False))[shift].any()
+
+
+@pytest.mark.slow
+def test_foot_bias_about_up_from_the_still_run_closes_the_loop(imported):
+    """The foot's bias about up from its whole still run and the restored weight shift: 0.046 m
+    3-D / 0.045 m horizontal against 0.114 / 0.113 m with both off (docs/foot-terms.md)."""
+    _, d3, dh = _drift(imported.stream)
+    _, d3_old, dh_old = _drift(imported.stream, ["foot_bias_up_from_run=false", "stance.swing_restores_peeled=false"])
+    assert dh < 0.07 and d3 < 0.07, (d3, dh)
+    assert dh_old > 1.5 * dh, (dh_old, dh)

@@ -323,6 +323,12 @@ class EstimatorConfig:
     filter_stance_height: bool = False
     #: longest IMU dropout interpolated across (s); a longer one is refused (preprocessing)
     imu_max_gap_s: float = 0.1
+    #: a foot sensor's gyro bias about "up" (its linearisation point and prior mean) is the mean
+    #: over the foot's whole first still run instead of the 2-s still interval (the tilt
+    #: components, and every sensor above the ankle, keep the interval): a foot on the ground
+    #: does not sway, but may settle after it is put down (x-io short_walk: 0.5-s means about up
+    #: -0.28 -> -0.03 deg/s over its 14-s run; docs/foot-terms.md). False: the interval's mean
+    foot_bias_up_from_run: bool = True
     terms: Terms = field(default_factory=Terms)
     sigmas: Sigmas = field(default_factory=Sigmas)
     robust: Robust = field(default_factory=Robust)

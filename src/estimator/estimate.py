@@ -174,6 +174,7 @@ def preprocess_config(cfg: EstimatorConfig, sensor_segments: dict[str, str]):
         sigma_speed_min_mps=cfg.sigmas.gnss_speed_floor_mps,
         max_gap_s=cfg.imu_max_gap_s,
         stance=cfg.stance,
+        bias_up_from_run="feet" if cfg.foot_bias_up_from_run else "none",
     )
 
 

@@ -8,7 +8,8 @@
    statistic, averaged over at most ``max_still_s``) at or after t_0 (``alignment``);
 3. the gyroscope bias linearisation point per sensor: the mean gyroscope reading over that
    still interval (``gyro_bias_from_still``; a linearisation point for the first-order bias
-   corrections, not a prior), the accelerometer's is 0;
+   corrections, not a prior), the accelerometer's is 0; a foot sensor's component about "up"
+   over its whole first still run instead (``bias_up_from_run``);
 4. increments dq, dv, dp with bias Jacobians per sensor (``increments``, eq. 2.2/2.4);
 5. initial orientations q_LS at t_0 from accelerometer + magnetometer over the still interval
    (``alignment.initial_orientation``), carried back to t_0 with the increments when the
@@ -91,6 +92,13 @@ class PreprocessConfig:
         run up to this long instead (orientation and mounts keep the still interval). Measured
         in docs/foot-terms.md (x-io short_walk 0.114 -> 0.052 m, Xsens 1-1's pelvis legs 0.5 m
         shorter): not the default.
+    bias_up_from_run: ``"feet"`` (default): a foot sensor's bias linearisation point about "up"
+        (the still interval's mean specific force) is the mean over the foot's own whole first
+        still run; its tilt components keep the still interval. A foot on the ground does not
+        sway but may settle after it is put down (x-io short_walk: 0.5-s means about up -0.28 ->
+        -0.03 deg/s over a 14-s run; loop 0.114 -> 0.046 m with the restored weight shift,
+        docs/foot-terms.md); a standing body's segments sway (simulated: 0.06-0.19 deg/s of
+        error over a 20-s run). ``"all"``: every sensor (experiments); ``"none"``: the interval.
     max_gap_factor: a gap between IMU samples longer than this many median sample periods
         is reported in the log (the increments interpolate across it) and flagged.
     max_gap_s: a longer gap (a dropout, not a few lost packets) inside the processed span is
@@ -120,6 +128,7 @@ class PreprocessConfig:
     max_still_s: float = STILL_MAX_DURATION_S
     still_margin_s: float = STILL_MARGIN_S
     bias_still_s: float | None = None
+    bias_up_from_run: str = "feet"
     max_gap_factor: float = 5.0
     max_gap_s: float = 0.1
     contact_min_speed_mps: float = 1.0
@@ -136,7 +145,8 @@ class PreprocessConfig:
             positive(name)
         if self.max_still_s < self.min_still_s:
             raise InputError(f"max_still_s {self.max_still_s} < min_still_s {self.min_still_s}", field="preprocess.max_still_s")
-        choices = {"interpolation": ("cubic", "linear"), "gnss_rule": ("next", "exact"), "mount_heading": ("mean", "pelvis")}
+        choices = {"interpolation": ("cubic", "linear"), "gnss_rule": ("next", "exact"), "mount_heading": ("mean", "pelvis"),
+                   "bias_up_from_run": ("feet", "all", "none")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise InputError(f"must be one of {allowed}, got {getattr(self, name)!r}", field=f"preprocess.{name}")
@@ -269,6 +279,26 @@ def _note(log: list[str], msg: str, warn: bool = False) -> None:
         warnings.warn(msg, PreprocessWarning, stacklevel=3)
 
 
+def _bias_up_from_run(bw: np.ndarray, n: str, s, m: np.ndarray, t: np.ndarray, cfg: PreprocessConfig, offset_s: float,
+                      t_from_s: float, log: list[str]) -> np.ndarray:
+    """The gyro-bias linearisation point ``bw`` (rad/s, sensor frame) with its component about
+    "up" (the mean specific force of the still interval ``m``) replaced by the mean over the
+    sensor's own whole first still run (``PreprocessConfig.bias_up_from_run``); unchanged when
+    the sensor has no still run of ``min_still_s``."""
+    try:
+        a, b = find_still_interval({n: s}, cfg.min_still_s, cfg.still, {n: offset_s}, None, t_from_s=t_from_s,
+                                   margin_s=cfg.still_margin_s)
+    except InputError:
+        return bw
+    run = (t >= a) & (t <= b)
+    up = np.mean(np.asarray(s.acc_S, float)[m], axis=0)
+    up /= np.linalg.norm(up)
+    w_up = float(np.mean(np.asarray(s.gyr_S, float)[run], axis=0) @ up)
+    _note(log, f"gyro bias {n}: about up {np.rad2deg(w_up):+.3f} deg/s, the still run [{a:.3f}, {b:.3f}] s "
+          f"(the still interval: {np.rad2deg(bw @ up):+.3f})")
+    return bw + (w_up - bw @ up) * up
+
+
 def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preprocessed:
     """Run the preprocessing chain of the module docstring on ``session``."""
     cfg = cfg or PreprocessConfig()
@@ -348,6 +378,8 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
             m = (t >= bias_win[n][0]) & (t <= bias_win[n][1])
             if np.any(m):
                 bw = np.mean(np.asarray(s.gyr_S, float)[m], axis=0)
+            if np.any(m) and (cfg.bias_up_from_run == "all" or (cfg.bias_up_from_run == "feet" and s.segment.startswith("foot"))):
+                bw = _bias_up_from_run(bw, n, s, m, t, cfg, offsets[n], t_s[0], log)
         increments[n] = compute_increments(s, t_s, bw_lin=bw, ba_lin=np.zeros(3), t_offset_s=offsets[n], interpolation=cfg.interpolation)
     _note(
         log,

@@ -131,6 +131,10 @@ class StanceConfig:
     #: a sample passing it is stationary too. 0 switches it off.
     rolling_gyr_radps: float = 0.0
     rolling_acc_mps2: float = 1.0
+    #: ``restore_peeled_next_to_swing``: the ends of a long run that the gravity-consistency test
+    #: removed are put back when a swing (``swing_gyr_radps``) lies within ``swing_window_s``
+    #: beyond them (a walking foot shifting its weight before its first step); False: as removed
+    swing_restores_peeled: bool = True
 
     def __post_init__(self) -> None:
         for name in ("consistency_acc_mps2",):
@@ -320,6 +324,38 @@ def gravity_consistent(t_s: np.ndarray, f_W: np.ndarray, still: np.ndarray, cfg:
     return still
 
 
+def restore_peeled_next_to_swing(t_s: np.ndarray, gyr_S: np.ndarray, shoe: np.ndarray, peeled: np.ndarray,
+                                 cfg: StanceConfig) -> np.ndarray:
+    """Put back the end of a long stance run that the gravity-consistency test removed when a
+    swing (angular rate above ``cfg.swing_gyr_radps``) follows within ``cfg.swing_window_s`` of
+    the run's end, and likewise its start when a swing precedes it (module docstring).
+
+    ``shoe``: the runs before the test, ``peeled``: after it. A walking foot shifts its weight
+    before its first step and settles after its last: the specific force wobbles about gravity
+    (x-io short_walk, the 1.4 s before the first step: D 0.37-0.54 m/s^2, turning at 4-25
+    deg/s, mean of f_W unchanged) while the foot stays where it is; a pedal starting to turn is
+    not followed by a swing (pedalling: 1-2.5 rad/s), so the bike's stops keep their trimmed
+    ends."""
+    if not (cfg.swing_gyr_radps > 0):
+        return peeled
+    t = np.asarray(t_s, float)
+    fast = np.linalg.norm(np.asarray(gyr_S, float), axis=1) > cfg.swing_gyr_radps
+    c_fast = np.r_[0, np.cumsum(fast)]
+    out = peeled.copy()
+    for a, b in zip(*true_runs(shoe)):
+        if t[b - 1] - t[a] + 1e-12 < cfg.consistency_min_run_s or peeled[a:b].all():
+            continue
+        kept = np.flatnonzero(peeled[a:b])
+        lo_keep, hi_keep = (a + kept[0], a + kept[-1] + 1) if len(kept) else (a, b)
+        after = np.searchsorted(t, t[b - 1] + cfg.swing_window_s + 1e-12, side="right")
+        before = np.searchsorted(t, t[a] - cfg.swing_window_s - 1e-12)
+        if c_fast[after] - c_fast[b] > 0:
+            out[hi_keep if len(kept) else a : b] = True
+        if c_fast[a] - c_fast[before] > 0:
+            out[a : lo_keep if len(kept) else b] = True
+    return out
+
+
 def gait_context(t_s: np.ndarray, gyr_S: np.ndarray, still: np.ndarray, cfg: StanceConfig) -> np.ndarray:
     """Drop the stance runs shorter than ``cfg.consistency_min_run_s`` with neither a swing
     (angular rate above ``cfg.swing_gyr_radps``) nor another stance run within
@@ -362,7 +398,10 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None) ->
         still = clean_runs(t, still, cfg.min_stance_s)
     if cfg.consistency_window_s > 0 and np.isfinite(cfg.consistency_acc_mps2) and still.any():
         f_W = gyro_frame_specific_force(t, stream.acc_S, stream.gyr_S)
+        shoe = still
         still = gravity_consistent(t, f_W, still, cfg, stream.rate_hz)
+        if cfg.swing_restores_peeled:
+            still = restore_peeled_next_to_swing(t, stream.gyr_S, shoe, still, cfg)
     if still.any():
         still = gait_context(t, stream.gyr_S, still, cfg)
     if cfg.min_stance_s > 0 or cfg.erode_s > 0:
