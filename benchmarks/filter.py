@@ -3,7 +3,9 @@
     python benchmarks/filter.py [--out benchmarks/out] [--window 10] [--skip-biking]
 
 Writes ``filter.json`` and ``filter.md``: per-step latency (median, p99) on the 7-sensor walking
-session with the given window; walking GNSS + contacts pelvis horizontal RMSE of the filter and
+session with the given window, and where a step's time goes (wall and CPU of this thread per
+part of the step: parameters, warm start, the solve, the batched linearisation, the arrival
+prior, the covariance recursion; medians and means over the steady-state steps); walking GNSS + contacts pelvis horizontal RMSE of the filter and
 of the smoother (and their ratio, same run); biking (GNSS, no contacts) the difference between
 the filter's and the smoother's pelvis tracks. Seeded; nothing is asserted.
 """
@@ -56,6 +58,7 @@ def main() -> int:
             "latency_all_steps_p99_ms": mf["step_latency_p99_ms"],
             "steps_not_converged": fi.stats.extra.get("steps_not_converged"),
             "median_iterations": fi.stats.extra.get("median_iterations"),
+            "step_breakdown": fi.stats.extra.get("step_breakdown"),
         }
         print(json.dumps(res["walking"], indent=1), flush=True)
         # the thesis' figure 4.3: the filter steps at each applied GNSS epoch, the smoother does not
@@ -92,6 +95,13 @@ def main() -> int:
         bk = res["biking"]
         md.append(f"- biking: filter - smoother pelvis horizontal difference max {bk['filter_minus_smoother_h_max_m']:.2f} m, "
                   f"RMS {bk['filter_minus_smoother_h_rms_m']:.2f} m")
+    bd = w.get("step_breakdown")
+    if bd:
+        md += ["", f"Where a steady-state step's time goes ({bd['steps']} steps; ms, median / mean; CPU is this thread's):", "",
+               "| part | wall | CPU |", "|---|---|---|"]
+        md += [f"| {n} | {bd['wall_ms'][n][0]:.2f} / {bd['wall_ms'][n][1]:.2f} | {bd['cpu_ms'][n][0]:.2f} / {bd['cpu_ms'][n][1]:.2f} |"
+               for n in bd["wall_ms"]]
+        md.append(f"| sum of means | {sum(v[1] for v in bd['wall_ms'].values()):.1f} | {sum(v[1] for v in bd['cpu_ms'].values()):.1f} |")
     (out / "filter.md").write_text("\n".join(md) + "\n")
     print(f"wrote {out / 'filter.json'} and {out / 'filter.md'}")
     return 0

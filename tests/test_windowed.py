@@ -1,5 +1,6 @@
 """The windowed smoother: seams that carry the past exactly (on consistent data the windows
-reproduce the full solve), the batched seam elimination against the filter's per-instant one,
+reproduce the full solve), the batched seam elimination against the per-instant reference
+(tests/reference_elimination.py),
 honest non-convergence, and the refusals."""
 
 import numpy as np
@@ -8,12 +9,14 @@ import pytest
 from gnssmocap import api
 from gnssmocap.errors import InputError
 from gnssmocap.estimator import estimate as E
+from gnssmocap.estimator.elimination import StepLinearization
 from gnssmocap.estimator.config import Calibrate, EstimatorConfig, SmootherWindows, SolverOptions
-from gnssmocap.estimator.filter import marginalize_instant
 from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.windowed import marginalize_span, slice_preprocessed, use_windows, window_bounds
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.sim import SimConfig, simulate
+from reference_elimination import covariance_at as reference_covariance_at
+from reference_elimination import linearize_instant, marginalize_instant
 
 #: 3.5 s windows overlapping by 1.5 s: five windows over a 12 s session
 SMALL = SmootherWindows(above_s=1.0, length_s=3.5, overlap_s=1.5)
@@ -78,6 +81,36 @@ def test_batched_seam_elimination_equals_the_filter_chain(noise_free):
     np.testing.assert_array_equal(prior[0], ref[0])
     np.testing.assert_allclose(prior[1], ref[1], rtol=1e-7, atol=1e-9 * np.abs(ref[1]).max())
     np.testing.assert_allclose(prior[2], ref[2], rtol=1e-5, atol=1e-6 * np.abs(ref[2]).max())  # pinv round-off
+
+
+def test_one_linearisation_serves_the_filters_three_eliminations(noise_free):
+    """The filter's step: the first instant eliminated with the window's own prior, the
+    second-to-last with an outside prior, the covariance at the last, all from one batched
+    linearisation, equal the per-instant reference."""
+    cfg = EstimatorConfig()
+    set_name, seg, chain = E.resolve_sensor_set(noise_free, cfg.sensor_set)
+    pre = preprocess(noise_free, E.preprocess_config(cfg, seg))
+    dims = BodyDimensions.from_height(noise_free.subject.height_m, noise_free.subject.segment_lengths_m or None)
+    keep = {}
+    E.run_smoother(noise_free, slice_preprocessed(pre, 0, 12), cfg, dims, set_name, seg, chain, keep=keep)
+    prob, x, p = keep["problem"], keep["x"], keep["p"]
+    n = prob.layout.n_inst
+    outside = marginalize_instant(prob, x, p, n - 3, marginalize_instant(prob, x, p, n - 4, None))
+    lin = StepLinearization(prob, x, p, [0, n - 2, n - 1], first_window=True)
+    for got, ref in [(lin.eliminate(0, lin.own_prior()), marginalize_instant(prob, x, p, 0, None, drop_ba_priors=True)),
+                     (lin.eliminate(n - 2, outside), marginalize_instant(prob, x, p, n - 2, outside))]:
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_allclose(got[1], ref[1], rtol=1e-7, atol=1e-9 * np.abs(ref[1]).max())
+        np.testing.assert_allclose(got[2], ref[2], rtol=1e-5, atol=1e-6 * np.abs(ref[2]).max())  # pinv round-off
+    prior = lin.eliminate(n - 2, outside)
+    # the information at the last instant (what the covariance inverts) to round-off; the
+    # covariance itself (heading and position barely observed over 1.2 s: variances ~1e4)
+    # amplifies that round-off by the block's condition number
+    got, ref = lin.information(n - 1, prior, neighbour=False), linearize_instant(prob, x, p, n - 1, prior, False, last=True)
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
+    cov, ref = lin.covariance(n - 1, prior), reference_covariance_at(prob, x, p, n - 1, prior)
+    np.testing.assert_allclose(cov, ref, rtol=1e-3, atol=1e-5 * np.abs(ref).max())
 
 
 def test_a_window_that_does_not_converge_makes_the_estimate_not_converged(noise_free, tmp_path):

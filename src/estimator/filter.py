@@ -37,11 +37,10 @@ import sys
 import time
 
 import numpy as np
-import scipy.linalg
 
 from gnssmocap.estimator import interrupt
 
-from gnssmocap.estimator.assembly import irls_weight
+from gnssmocap.estimator.elimination import StepLinearization, error_map, marginal_information, quat_tangent  # noqa: F401 (re-exported)
 from gnssmocap.estimator.estimate import (Estimate, antenna_lever_arm, gnss_gate, gnss_residuals, initial_priors,
                                           make_estimate, prepare_problem)
 from gnssmocap.estimator.problem import gnss_error_params, gnss_white_sigmas
@@ -50,116 +49,13 @@ from gnssmocap.models.frames import GRAVITY_L
 from gnssmocap.models.rotations import quat_mul, quat_normalize, quat_to_matrix, skew
 
 
-def quat_tangent(q: np.ndarray) -> np.ndarray:
-    """dq/d(dtheta) (4x3) of q ⊗ Exp(dtheta) at dtheta = 0."""
-    w, x, y, z = q
-    return 0.5 * np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])
-
-
-def tangent_map(layout, x: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Matrix T (len(cols) x n_tan) mapping tangent perturbations onto x[cols]."""
-    n = len(cols)
-    # walk cols in layout order: quaternion quadruples become 3 tangent columns
-    T = np.zeros((n, n))
-    j = 0
-    i = 0
-    qstarts = {int(r[0]) for s in layout.sensors for r in layout.idx(s, "q")}
-    while i < n:
-        c = int(cols[i])
-        if c in qstarts:
-            T[i : i + 4, j : j + 3] = quat_tangent(x[c : c + 4])
-            i += 4
-            j += 3
-        else:
-            T[i, j] = 1.0
-            i += 1
-            j += 1
-    return T[:, :j]
-
-
-def _null_space(A: np.ndarray, n: int) -> np.ndarray:
-    if A.shape[0] == 0:
-        return np.eye(n)
-    return scipy.linalg.null_space(A, rcond=1e-10)
-
-
-def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, drop_ba_priors: bool, last: bool):
-    """Gauss-Newton information of the factors that touch window instant j and reach no
-    earlier instant, in the tangent space of (x_j[, x_{j+1}], ba), plus the hard constraints.
-
-    ``prior``: ``(z_bar, g, H)`` in x-space over (x_j, ba) used instead of the window's own
-    arrival stage (the covariance recursion), or None.
-    """
-    L = problem.layout
-    nlp = problem.nlp
-    idx_j = L.step_idx(j)
-    idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
-    cols = np.concatenate([idx_j] + ([] if last else [L.step_idx(j + 1)]) + [idx_ba])
-    colpos = -np.ones(L.n_x, dtype=np.int64)
-    colpos[cols] = np.arange(len(cols))
-    inj = np.zeros(L.n_x, dtype=bool)
-    inj[idx_j] = True
-    select = {}
-    H_arr = None
-    if prior is not None:
-        zb, ga, Ha = prior
-        vi = np.concatenate([idx_j, idx_ba])
-        H_arr = (vi, Ha, Ha @ (x[vi] - zb) + ga)
-    for st in nlp.stages:
-        if st.name == "quat_norm":
-            continue
-        if st.name == "arrival":  # a quadratic form: its x-space Hessian is a parameter block
-            if prior is None and j == 0:
-                n_a = st.var_idx.shape[1]
-                th = p[st.par_idx[0]]
-                zb, ga, Ha = th[:n_a], th[n_a : 2 * n_a], th[2 * n_a :].reshape(n_a, n_a).T
-                vi = st.var_idx[0]
-                H_arr = (vi, Ha, Ha @ (x[vi] - zb) + ga)
-            continue
-        if st.kind == "constraint" and not np.all(st.lbg == st.ubg):
-            continue  # inequalities (leg length, hip bounds) are inactive in the normal range
-        touches = inj[st.var_idx].any(axis=1) & (colpos[st.var_idx] >= 0).all(axis=1)
-        if drop_ba_priors and st.name == "acc_bias_prior":
-            touches[:] = True
-        select[st.name] = np.nonzero(touches)[0]
-    Jrows, Arows, rvals = [], [], []
-    for st, vi, val, jac in nlp.linearize(x, p, select):
-        m, n_out, n_z = jac.shape
-        if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
-            sw = np.sqrt(irls_weight(st, val, p[st.par_idx[select[st.name], -1]]))
-            val, jac = val * sw[:, None], jac * sw[:, None, None]
-        block = np.zeros((m * n_out, len(cols)))
-        rows = np.repeat(np.arange(m) * n_out, n_out) + np.tile(np.arange(n_out), m)
-        for c in range(n_z):
-            block[rows, np.repeat(colpos[vi[:, c]], n_out)] += jac[:, :, c].ravel()
-        (Jrows if st.kind in ("cost", "robust") else Arows).append(block)
-        if st.kind in ("cost", "robust"):
-            rvals.append(val.ravel())
-    T = tangent_map(L, x, cols)
-    J = np.vstack(Jrows) @ T if Jrows else np.zeros((0, T.shape[1]))
-    A = np.vstack(Arows) @ T if Arows else np.zeros((0, T.shape[1]))
-    r = np.concatenate(rvals) if rvals else np.zeros(0)
-    Lam = J.T @ J
-    grad = J.T @ r
-    if H_arr is not None:
-        vi, H, g_x = H_arr
-        Ta = T[colpos[vi]]
-        Lam += Ta.T @ H @ Ta
-        grad += Ta.T @ g_x
-    return Lam, grad, A
-
-
 def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior=None, drop_ba_priors: bool = False):
     """Prior ``(z_bar, g, H)`` on (x_{j+1}, ba) after eliminating window instant j (module
-    docstring): ``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` in x-space."""
-    L = problem.layout
-    Lam, grad, A = _linearize_instant(problem, x, p, j, prior, drop_ba_priors, last=False)
-    n0 = 12 * len(L.sensors) + L.extra_step
-    Lm, gm = marginal_information(Lam, A[:, :n0], n0, g=grad)
-    idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
-    z_bar = x[np.concatenate([L.step_idx(j + 1), idx_ba])]
-    Pm = error_map(z_bar, len(L.sensors), L.extra_step)
-    return z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm
+    docstring): ``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` in x-space.
+    ``prior`` over (x_j, ba) replaces the window's own arrival prior (used at j = 0 without it);
+    ``drop_ba_priors``: the window starts the recording (its bias priors are eliminated too)."""
+    lin = StepLinearization(problem, x, p, [j], first_window=drop_ba_priors)
+    return lin.eliminate(j, _prior_at(lin, j, prior))
 
 
 def marginalize_first(problem, x: np.ndarray, p: np.ndarray, drop_ba_priors: bool):
@@ -171,9 +67,13 @@ def marginalize_first(problem, x: np.ndarray, p: np.ndarray, drop_ba_priors: boo
 def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior) -> np.ndarray:
     """Covariance (tangent space: per sensor dp, dv, dtheta, dbw; then dba) of window instant j
     from a prior on (x_j, ba) and the factors at j, with the hard constraints at j."""
-    Lam, _, A = _linearize_instant(problem, x, p, j, prior, False, last=True)
-    N = _null_space(A, Lam.shape[0])
-    return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
+    lin = StepLinearization(problem, x, p, [j])
+    return lin.covariance(j, _prior_at(lin, j, prior))
+
+
+def _prior_at(lin: StepLinearization, j: int, prior):
+    """The prior on (x_j, ba): the given one, else the window's own arrival prior at j = 0."""
+    return prior if prior is not None or j != 0 else lin.own_prior()
 
 
 def pelvis_covariance(cov: np.ndarray, sensors: tuple, q_LS: np.ndarray, mount, sensor: str):
@@ -201,44 +101,6 @@ def fix_covariance(cov: np.ndarray, sensors: tuple, q_LS: np.ndarray, mount, sen
     u = quat_to_matrix(mount.q_BS).T @ mount.r_B_m
     J = np.hstack([np.eye(3), R @ skew(u), np.eye(3)])
     return J @ S @ J.T
-
-
-def error_map(z_bar: np.ndarray, n_sensors: int, n_extra: int = 0) -> np.ndarray:
-    """P with e = P (z - z_bar): identity on p, v, bw, the per-instant extras and ba;
-    2 vec(q_bar^* ⊗ .) on q. z = [13 per sensor, n_extra, 3 per sensor]."""
-    n_a = 16 * n_sensors + n_extra
-    P = np.zeros((15 * n_sensors + n_extra, n_a))
-    for i in range(n_sensors):
-        o, r = 13 * i, 12 * i
-        P[r : r + 6, o : o + 6] = np.eye(6)
-        w, x, y, z = z_bar[o + 6 : o + 10]
-        # rows 1..3 of the left-multiplication matrix of conj(q_bar)
-        P[r + 6 : r + 9, o + 6 : o + 10] = 2.0 * np.array([[-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
-        P[r + 9 : r + 12, o + 10 : o + 13] = np.eye(3)
-    P[12 * n_sensors :, 13 * n_sensors :] = np.eye(3 * n_sensors + n_extra)
-    return P
-
-
-def marginal_information(Lam: np.ndarray, A0: np.ndarray, n0: int, g: np.ndarray | None = None):
-    """Marginalise the first ``n0`` variables of the Gaussian ``1/2 d^T Lam d + g^T d`` subject
-    to ``A0 d_0 = 0`` (module docstring): null-space projection, then the Schur complement.
-
-    Returns ``(Lam_m, g_m)``, the information and gradient (at d = 0) of the remaining
-    variables; ``Lam_m`` is symmetrised and projected onto the semi-definite cone.
-    """
-    N = _null_space(A0, n0)
-    L00 = N.T @ Lam[:n0, :n0] @ N
-    L0r = N.T @ Lam[:n0, n0:]
-    Lrr = Lam[n0:, n0:]
-    L00_inv = np.linalg.pinv(L00, rcond=1e-12, hermitian=True)
-    Lm = Lrr - L0r.T @ L00_inv @ L0r
-    Lm = 0.5 * (Lm + Lm.T)
-    w, V = np.linalg.eigh(Lm)
-    Lm = (V * np.clip(w, 0.0, None)) @ V.T
-    gm = None
-    if g is not None:
-        gm = g[n0:] - L0r.T @ L00_inv @ (N.T @ g[:n0])
-    return Lm, gm
 
 
 def _predict(x_last: dict, inc, k: int, T: float) -> dict:
@@ -272,6 +134,37 @@ def _innovation_chi2(prob, x0, p, local: int, P_pos, gnss, k: int, sigmas=None) 
     w = 1.0 / np.array([sh, sh, sv])
     S = np.eye(3) + (w[:, None] * P_pos * w[None, :])
     return float(r @ np.linalg.solve(S, r))
+
+
+class StepClock:
+    """Wall and CPU (this thread's) time of each part of each filter step, in ms."""
+
+    PARTS = ("setup", "parameters", "warm_start", "gate", "solve", "linearisation", "arrival", "covariance",
+             "bookkeeping")
+
+    def __init__(self, n_steps: int):
+        self.wall = {n: np.zeros(n_steps) for n in self.PARTS}
+        self.cpu = {n: np.zeros(n_steps) for n in self.PARTS}
+        self.k = 0
+        self.t = self.c = 0.0
+
+    def start(self, k: int) -> None:
+        self.k, self.t, self.c = k, time.perf_counter(), time.thread_time()
+
+    def mark(self, part: str) -> None:
+        """Charge the time since the last mark to ``part``."""
+        t, c = time.perf_counter(), time.thread_time()
+        self.wall[part][self.k] += 1e3 * (t - self.t)
+        self.cpu[part][self.k] += 1e3 * (c - self.c)
+        self.t, self.c = t, c
+
+    def summary(self, first: int, last: int) -> dict:
+        """Per part, median and mean over the steps ``first`` .. ``last - 1`` (the steady state
+        after the growing windows): ``{"steps": n, "wall_ms": {part: [median, mean]}, "cpu_ms": ...}``."""
+        def stats(d):
+            return {n: [float(np.median(v[first:last])), float(np.mean(v[first:last]))] if last > first else [np.nan, np.nan]
+                    for n, v in d.items()}
+        return {"steps": max(last - first, 0), "wall_ms": stats(self.wall), "cpu_ms": stats(self.cpu)}
 
 
 def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
@@ -360,6 +253,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     stopped_at = None
     interrupted = False
     t_loop = time.perf_counter()
+    clock = StepClock(K1)
     last_print = 0.0
     total_iter = 0
     t_fun = t_la = 0.0  # the steps' function-evaluation and linear-algebra times, summed
@@ -383,6 +277,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
 
     for k in range(n_first - 1, K1):
         t0 = time.perf_counter()
+        clock.start(k)
         s = max(0, k - Lw)
         n = k - s + 1
         use_arrival = s > 0
@@ -394,9 +289,11 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             stopped_at = k
             interrupted = True
             break
+        clock.mark("setup")
         anchors = height_anchor()
         p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None,
                             gnss_rejected=rejected, height_anchor=anchors)
+        clock.mark("parameters")
         # warm start
         if x_prev is None:
             x0 = x0_full
@@ -415,6 +312,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 states[sn] = {f: np.vstack([keep[f], pred[f][None, :]]) for f in ("p", "v", "q", "bw")}
                 states[sn]["ba"] = d["ba"]
             x0 = prob.layout.pack(states)
+        clock.mark("warm_start")
         if gate < np.inf and k in gnss_at:
             # innovation test at the prediction: the whitened residual of the new fix at the
             # warm start, against its covariance I + W P W (P: the pelvis position covariance
@@ -432,7 +330,9 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 last_fix_k = k
                 # once forced open, the gate stays open until a fix passes it again
                 gate_forced_open = chi > gate
+        clock.mark("gate")
         x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p, cost_terms=False)
+        clock.mark("solve")
         ok = stats.converged or (stats.status == "Maximum_Iterations_Exceeded" and stats.max_violation < 1e-6)
         if not ok:
             n_bad += 1
@@ -452,28 +352,39 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             ba_out[sn] = st[sn]["ba"]
             if sn in h_latest:
                 h_latest[sn][s : k + 1] = st[sn]["p"][:, 2]
+        # one batched linearisation of the factors of the instants eliminated at this step:
+        # the window's first (the next window's arrival prior) and, for the covariance
+        # recursion, its last two
+        slide = k + 1 < K1 and max(0, k + 1 - Lw) == s + 1
+        jl = n - 1
+        want = ([0] if slide else []) + (([jl - 1] if k > 0 else []) + [jl] if covariance else [])
+        clock.mark("bookkeeping")
+        lin = StepLinearization(prob, x, p, want, first_window=not use_arrival) if want else None
+        clock.mark("linearisation")
         # the next window slides: marginalise this window's first state
-        if k + 1 < K1 and max(0, k + 1 - Lw) == s + 1:
-            arrival = marginalize_first(prob, x, p, drop_ba_priors=not use_arrival)
+        if slide:
+            arrival = lin.eliminate(0, lin.own_prior())
+        clock.mark("arrival")
         if covariance:
             # a one-step recursion on the filter's own estimates: the prior on x_k from
             # everything before k, then the factors at k (module docstring)
-            jl = n - 1
             if k == 1:
                 cov0 = covariance_at(prob, x, p, 0, None)
                 cov_p[0], cov_h[0] = pelvis_covariance(cov0, sensors, st[cov_sensor]["q"][0], pre.mounts[cov_sensor], cov_sensor)
             if k > 0:
-                run_prior = marginalize_instant(prob, x, p, jl - 1, run_prior, drop_ba_priors=(k == 1))
-            cov = covariance_at(prob, x, p, jl, run_prior)
+                run_prior = lin.eliminate(jl - 1, _prior_at(lin, jl - 1, run_prior))
+            cov = lin.covariance(jl, run_prior)
             cpos, hvar = pelvis_covariance(cov, sensors, st[cov_sensor]["q"][-1], pre.mounts[cov_sensor], cov_sensor)
             if markov:
                 cov_fix[k] = fix_covariance(cov, sensors, st[cov_sensor]["q"][-1], pre.mounts[cov_sensor], cov_sensor)
             cov_p[k] = cpos
             cov_h[k] = hvar
+        clock.mark("covariance")
         x_prev = x
         prev_layout = prob.layout
         s_prev = s
         latency[k] = 1e3 * (time.perf_counter() - t0)
+        clock.mark("bookkeeping")
         if progress and time.perf_counter() - last_print > 0.5:
             last_print = time.perf_counter()
             rate = (k + 1) / (last_print - t_loop)
@@ -516,7 +427,8 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         n_x=int(cache[next(iter(cache))][0].nlp.n_x),
         n_g=int(cache[next(iter(cache))][0].nlp.n_g),
         build_s=build_s,
-        extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad, "median_iterations": float(np.median(iters))},
+        extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad, "median_iterations": float(np.median(iters)),
+               "step_breakdown": clock.summary(Lw + 1, K1)},
     )
     if codegen is not None:
         stats.extra["codegen"] = {"built": cg_built, "problems": len(cache)}

@@ -10,7 +10,7 @@ the smoother's problem over its instants (``estimate.run_smoother`` on the windo
 the preprocessing, with its robust passes), except that its first instant carries a marginal
 (Gaussian) prior instead of the initialisation priors: the factors of every instant before the
 seam, eliminated at the previous window's solution (the filter's arrival-cost machinery,
-``filter.marginal_information``: the constraint null space, then the Schur complement), so
+``elimination.StepLinearization``: the constraint null space, then the Schur complement), so
 that the next window sees the past as the full solve would, to first order. The constant
 accelerometer biases are part of that prior and so carried from window to window.
 
@@ -36,9 +36,8 @@ import numpy as np
 
 from gnssmocap.errors import InputError
 from gnssmocap.estimator import interrupt
-from gnssmocap.estimator.assembly import irls_weight
 from gnssmocap.estimator.estimate import Estimate, make_estimate, run_smoother
-from gnssmocap.estimator.filter import error_map, marginal_information, quat_tangent
+from gnssmocap.estimator.elimination import StepLinearization
 from gnssmocap.estimator.solve import SolveStats
 
 
@@ -103,151 +102,26 @@ def slice_preprocessed(pre, a: int, b: int, q0: dict | None = None):
     return out
 
 
-class _SeamLinearization:
-    """Index maps of one window's layout for the batched seam elimination: the x-space columns
-    of one elimination step are (x_j, x_i, ba), j the instant eliminated, i its neighbour that
-    is kept (j + 1 forward, j - 1 backward)."""
-
-    def __init__(self, layout):
-        L = self.layout = layout
-        self.ns = len(L.sensors)
-        self.step = L.per_step
-        self.idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
-        self.n_cols = 2 * self.step + len(self.idx_ba)
-        qoff = np.array([L._field_off[(s, "q")] for s in L.sensors])
-        qx = set(np.concatenate([qoff, qoff + self.step]).tolist())  # quaternion starts among the columns
-        t_of = -np.ones(self.n_cols, dtype=np.int64)
-        self.q_blocks = []  # (x column, tangent column) of each quaternion
-        c = j = 0
-        while c < self.n_cols:
-            if c in qx:
-                self.q_blocks.append((c, j))
-                c += 4
-                j += 3
-            else:
-                t_of[c] = j
-                c += 1
-                j += 1
-        self.n_tan = j
-        self.plain = np.flatnonzero(t_of >= 0)
-        self.plain_t = t_of[self.plain]
-
-    def tangent(self, x: np.ndarray, j: int, i: int) -> np.ndarray:
-        """T (n_cols x n_tan): tangent perturbations onto the columns (x_j, x_i, ba)."""
-        T = np.zeros((self.n_cols, self.n_tan))
-        T[self.plain, self.plain_t] = 1.0
-        for c, t in self.q_blocks:
-            xc = (j if c < self.step else i) * self.step + c % self.step
-            T[c : c + 4, t : t + 3] = quat_tangent(x[xc : xc + 4])
-        return T
-
-
 def marginalize_span(problem, x: np.ndarray, p: np.ndarray, n_elim: int, first_window: bool, reverse: bool = False):
     """Prior ``(z_bar, g, H)`` (x-space, the filter's arrival form) of a window solved at
     ``x``, after eliminating its first ``n_elim`` instants (a prior on x_{n_elim}), or with
     ``reverse`` its last ``n_elim`` (a prior on x_{n - n_elim - 1}, from the instants after it),
-    together with the biases. Forward it is the chain of the filter's ``marginalize_instant``
-    (same factors, same elimination) with one batched linearisation of every factor involved
-    instead of one per instant; backward the mirror image (each step eliminates x_j with the
-    factors that touch it and nothing later, the dynamics into x_j included).
+    together with the biases. Forward it is the filter's chain of eliminations (same factors,
+    same code: ``elimination.StepLinearization``, one batched linearisation of every factor
+    involved); backward the mirror image (each step eliminates x_j with the factors that
+    touch it and nothing later, the dynamics into x_j included).
 
     ``first_window``: the window starts the recording, so the initialisation and bias priors
     are among the eliminated factors (forward only). The window's own prior at the eliminated
     end (``arrival`` forward, ``departure`` backward) starts the chain. Returns the prior and
     the number of factors dropped because they reach over more than one step."""
-    nlp, L = problem.nlp, problem.layout
-    M = _SeamLinearization(L)
-    n = L.n_inst
-    ba0, ba1 = L.ba_off, L.ba_off + len(M.idx_ba)
+    n = problem.layout.n_inst
     order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
-    j_lo = min(order_j)
-    select, steps = {}, {}
-    dropped = 0
-    start = None
-    for st in nlp.stages:
-        if st.name == "quat_norm":
-            continue  # unit quaternions: the tangent parameterisation
-        if st.name in ("arrival", "departure"):
-            if st.name == ("departure" if reverse else "arrival"):
-                start = st
-            continue
-        if st.kind == "constraint" and not np.all(st.lbg == st.ubg):
-            continue  # inequalities are inactive in the normal range (as in the filter)
-        if st.kind not in ("cost", "robust", "constraint"):
-            raise InputError(f"the windowed smoother cannot carry the {st.name!r} term across a seam; "
-                             "set smoother_windows.above_s = 0 for the full solve")
-        vi = st.var_idx
-        if np.any(vi >= ba1):
-            raise InputError(f"the windowed smoother cannot carry constant unknowns ({st.name!r}) across a seam; "
-                             "set smoother_windows.above_s = 0 for the full solve")
-        inst = np.where(vi < ba0, vi // M.step, -1)
-        has = (inst >= 0).any(axis=1)
-        lo = np.where(inst >= 0, inst, np.iinfo(np.int64).max).min(axis=1)
-        hi = inst.max(axis=1)
-        if reverse:
-            step = np.where(has, hi, -1)
-            inside = step >= n - n_elim
-        else:
-            step = np.where(has, lo, 0 if first_window else -1)
-            inside = (step >= 0) & (step < n_elim)
-        ok = inside & (~has | (hi - lo <= 1))
-        dropped += int(np.sum(inside & has & (hi - lo > 1)))
-        rows = np.flatnonzero(ok)
-        if len(rows):
-            select[st.name] = rows
-            steps[st.name] = step[rows]
-    lin = nlp.linearize(x, p, select)
-    # per stage: rows grouped by step, their x-space columns among (x_j, x_i, ba)
-    parts = []
-    for st, vi, val, jac in lin:
-        stp = steps[st.name]
-        if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
-            sw = np.sqrt(irls_weight(st, val, p[st.par_idx[select[st.name], -1]]))
-            val, jac = val * sw[:, None], jac * sw[:, None, None]
-        rel = np.abs(vi // M.step - stp[:, None])  # 0: the eliminated instant, 1: its kept neighbour
-        col = np.where(vi < ba0, rel * M.step + vi % M.step, 2 * M.step + (vi - ba0))
-        order = np.argsort(stp, kind="stable")
-        bounds = np.searchsorted(stp[order] - j_lo, np.arange(n_elim + 1))
-        parts.append((st.kind, order, bounds, col, val, jac))
-    prior = None
-    if start is not None:
-        n_a = start.var_idx.shape[1]
-        th = p[start.par_idx[0]]
-        prior = (th[:n_a], th[n_a : 2 * n_a], th[2 * n_a :].reshape(n_a, n_a).T)
-    n0 = 12 * M.ns + L.extra_step
-    zi = np.r_[0 : M.step, 2 * M.step : M.n_cols]  # (x_j, ba) among the columns
+    lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
+    prior = lin.own_prior()
     for j in order_j:
-        i = j - 1 if reverse else j + 1
-        JtJ = np.zeros((M.n_cols, M.n_cols))
-        Jtr = np.zeros(M.n_cols)
-        A_rows = []
-        for kind, order, bounds, col, val, jac in parts:
-            r = order[bounds[j - j_lo] : bounds[j - j_lo + 1]]
-            if not len(r):
-                continue
-            m, n_out, _ = jac[r].shape
-            B = np.zeros((m, n_out, M.n_cols))
-            np.add.at(B, (np.arange(m)[:, None, None], np.arange(n_out)[None, :, None], col[r][:, None, :]), jac[r])
-            B = B.reshape(m * n_out, M.n_cols)
-            if kind == "constraint":
-                A_rows.append(B)
-            else:
-                JtJ += B.T @ B
-                Jtr += B.T @ val[r].ravel()
-        if prior is not None:
-            zb, ga, Ha = prior
-            xz = np.concatenate([x[L.step_idx(j)], x[M.idx_ba]])
-            JtJ[np.ix_(zi, zi)] += Ha
-            Jtr[zi] += Ha @ (xz - zb) + ga
-        T = M.tangent(x, j, i)
-        Lam = T.T @ JtJ @ T
-        grad = T.T @ Jtr
-        A = np.vstack(A_rows) @ T if A_rows else np.zeros((0, M.n_tan))
-        Lm, gm = marginal_information(Lam, A[:, :n0], n0, g=grad)
-        z_bar = np.concatenate([x[L.step_idx(i)], x[M.idx_ba]])
-        Pm = error_map(z_bar, M.ns, L.extra_step)
-        prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
-    return prior, dropped
+        prior = lin.eliminate(j, prior)
+    return prior, lin.dropped
 
 
 def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None,

@@ -1,0 +1,259 @@
+"""Eliminating instants of a solved window: the Gaussian marginal of the factors they leave.
+
+One implementation for the filter's arrival cost and covariance recursion
+(``gnssmocap.estimator.filter``) and the windowed smoother's seam priors
+(``gnssmocap.estimator.windowed``). The derivation is in the filter's module docstring and
+docs/filter.md; in short: the factors that touch instant j and reach no earlier instant
+(forward; no later one backward) are linearised at the window's solution x in the tangent space
+d = (dx_j, dx_i, dba) — i = j + 1 forward, j - 1 backward; right perturbations
+q = q_bar ⊗ Exp(dtheta) for quaternions, so their unit norm needs no constraint — giving the
+Gauss-Newton information Lambda = J^T J and gradient g = J^T r, subject to the linearised hard
+constraints A dx_j = 0. dx_j = N xi with N a basis of the null space of A; eliminating xi
+(Schur complement) leaves the marginal of (x_i, ba):
+
+    Lambda_m = L_rr - L_r0 N (N^T L_00 N)^+ N^T L_0r,
+    g_m      = g_r  - L_r0 N (N^T L_00 N)^+ N^T g_0,
+
+returned in x-space as a prior ``(z_bar, g, H)`` with
+``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` on z = (x_i, ba) (``error_map``).
+
+``StepLinearization`` evaluates every selected factor of every requested instant with one
+batched call per stage (``AssembledNLP.linearize``) and assembles each instant's J^T J and
+J^T r from it; the elimination itself is per instant. Frames and units are those of the
+layout's states (p in m in L, v in m/s, q_LS unit quaternions, biases in rad/s and m/s^2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from gnssmocap.errors import InputError
+from gnssmocap.estimator.assembly import irls_weight
+
+
+def quat_tangent(q: np.ndarray) -> np.ndarray:
+    """dq/d(dtheta) (4x3) of q ⊗ Exp(dtheta) at dtheta = 0."""
+    w, x, y, z = q
+    return 0.5 * np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])
+
+
+def null_space(A: np.ndarray, n: int) -> np.ndarray:
+    """Orthonormal basis (n x n - rank) of the null space of A (the identity without rows)."""
+    if A.shape[0] == 0:
+        return np.eye(n)
+    return scipy.linalg.null_space(A, rcond=1e-10)
+
+
+def error_map(z_bar: np.ndarray, n_sensors: int, n_extra: int = 0) -> np.ndarray:
+    """P with e = P (z - z_bar): identity on p, v, bw, the per-instant extras and ba;
+    2 vec(q_bar^* ⊗ .) on q. z = [13 per sensor, n_extra, 3 per sensor]."""
+    n_a = 16 * n_sensors + n_extra
+    P = np.zeros((15 * n_sensors + n_extra, n_a))
+    for i in range(n_sensors):
+        o, r = 13 * i, 12 * i
+        P[r : r + 6, o : o + 6] = np.eye(6)
+        w, x, y, z = z_bar[o + 6 : o + 10]
+        # rows 1..3 of the left-multiplication matrix of conj(q_bar)
+        P[r + 6 : r + 9, o + 6 : o + 10] = 2.0 * np.array([[-x, w, z, -y], [-y, -z, w, x], [-z, y, -x, w]])
+        P[r + 9 : r + 12, o + 10 : o + 13] = np.eye(3)
+    P[12 * n_sensors :, 13 * n_sensors :] = np.eye(3 * n_sensors + n_extra)
+    return P
+
+
+def marginal_information(Lam: np.ndarray, A0: np.ndarray, n0: int, g: np.ndarray | None = None):
+    """Marginalise the first ``n0`` variables of the Gaussian ``1/2 d^T Lam d + g^T d`` subject
+    to ``A0 d_0 = 0`` (module docstring): null-space projection, then the Schur complement.
+
+    Returns ``(Lam_m, g_m)``, the information and gradient (at d = 0) of the remaining
+    variables; ``Lam_m`` is symmetrised and projected onto the semi-definite cone.
+    """
+    N = null_space(A0, n0)
+    L00 = N.T @ Lam[:n0, :n0] @ N
+    L0r = N.T @ Lam[:n0, n0:]
+    Lrr = Lam[n0:, n0:]
+    L00_inv = np.linalg.pinv(L00, rcond=1e-12, hermitian=True)
+    Lm = Lrr - L0r.T @ L00_inv @ L0r
+    Lm = 0.5 * (Lm + Lm.T)
+    w, V = np.linalg.eigh(Lm)
+    Lm = (V * np.clip(w, 0.0, None)) @ V.T
+    gm = None
+    if g is not None:
+        gm = g[n0:] - L0r.T @ L00_inv @ (N.T @ g[:n0])
+    return Lm, gm
+
+
+class StepLinearization:
+    """The factors of some instants of a window solved at ``x``, linearised once.
+
+    ``steps``: the instants j to eliminate (or to take the covariance at). A factor belongs to
+    the instant it touches first (forward: its lowest instant; ``reverse``: its highest) and
+    is kept when it reaches at most one instant further (the neighbour i); the x-space columns
+    of instant j are (x_j, x_i, ba). ``first_window``: the window starts the recording, so the
+    factors on the constants alone (the accelerometer-bias prior) belong to instant 0
+    (forward only). Quaternion norms are left out (tangent parameterisation), and so are
+    inequality constraints (inactive in the normal range). ``dropped`` counts the factors of
+    the instants left out because they reach over more than one step (the stance-height
+    pairs).
+    """
+
+    def __init__(self, problem, x: np.ndarray, p: np.ndarray, steps, first_window: bool = False, reverse: bool = False):
+        nlp, L = problem.nlp, problem.layout
+        self.layout, self.x, self.p, self.reverse = L, x, p, reverse
+        self.ns = len(L.sensors)
+        self.step = S = L.per_step
+        self.idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
+        self.n_cols = 2 * S + len(self.idx_ba)
+        self.n0 = 12 * self.ns + L.extra_step  # tangent dimension of one instant
+        ba0, ba1 = L.ba_off, L.ba_off + len(self.idx_ba)
+        n = L.n_inst
+        steps = np.unique(np.asarray(list(steps), dtype=np.int64))
+        wanted = np.zeros(n + 1, dtype=bool)
+        wanted[steps] = True
+        select, step_of = {}, {}
+        self.dropped = 0
+        self.start = None  # the window's own prior at the eliminated end (arrival / departure)
+        for st in nlp.stages:
+            if st.name == "quat_norm":
+                continue
+            if st.name in ("arrival", "departure"):
+                if st.name == ("departure" if reverse else "arrival"):
+                    self.start = st
+                continue
+            if st.kind == "constraint" and not np.all(st.lbg == st.ubg):
+                continue
+            if st.kind not in ("cost", "robust", "constraint"):
+                raise InputError(f"the {st.name!r} term cannot be carried by a marginal prior; "
+                                 "set smoother_windows.above_s = 0 for the full solve")
+            vi = st.var_idx
+            if np.any(vi >= ba1):
+                raise InputError(f"constant unknowns ({st.name!r}) cannot be carried by a marginal prior; "
+                                 "set smoother_windows.above_s = 0 for the full solve")
+            inst = np.where(vi < ba0, vi // S, -1)
+            has = (inst >= 0).any(axis=1)
+            lo = np.where(inst >= 0, inst, np.iinfo(np.int64).max).min(axis=1)
+            hi = inst.max(axis=1)
+            if reverse:
+                stp = np.where(has, hi, -1)
+            else:
+                stp = np.where(has, lo, 0 if first_window else -1)
+            inside = (stp >= 0) & wanted[np.clip(stp, 0, n)]
+            ok = inside & (~has | (hi - lo <= 1))
+            self.dropped += int(np.sum(inside & has & (hi - lo > 1)))
+            rows = np.flatnonzero(ok)
+            if len(rows):
+                select[st.name] = rows
+                step_of[st.name] = stp[rows]
+        # one batched evaluation per stage; per stage the rows grouped by instant, their
+        # x-space columns among (x_j, x_i, ba)
+        self._parts = []
+        for st, vi, val, jac in nlp.linearize(x, p, select):
+            stp = step_of[st.name]
+            if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
+                sw = np.sqrt(irls_weight(st, val, p[st.par_idx[select[st.name], -1]]))
+                val, jac = val * sw[:, None], jac * sw[:, None, None]
+            rel = np.abs(vi // S - stp[:, None])  # 0: the instant itself, 1: its neighbour
+            col = np.where(vi < ba0, rel * S + vi % S, 2 * S + (vi - ba0))
+            nb = ((vi < ba0) & (rel == 1)).any(axis=1)  # touches the neighbour
+            order = np.argsort(stp, kind="stable")
+            bounds = np.searchsorted(stp[order], np.arange(n + 1))
+            repeats = vi.shape[1] > 1 and bool(np.any(np.diff(np.sort(vi, axis=1), axis=1) == 0))
+            self._parts.append((st.kind, order, bounds, col, val, jac, nb, repeats))
+        qoff = np.array([L._field_off[(s, "q")] for s in L.sensors])
+        qx = set(np.concatenate([qoff, qoff + S]).tolist())  # quaternion starts among the columns
+        t_of = -np.ones(self.n_cols, dtype=np.int64)
+        self._q_blocks = []  # (x column, tangent column) of each quaternion
+        c = t = 0
+        while c < self.n_cols:
+            if c in qx:
+                self._q_blocks.append((c, t))
+                c += 4
+                t += 3
+            else:
+                t_of[c] = t
+                c += 1
+                t += 1
+        self.n_tan = t
+        self._plain = np.flatnonzero(t_of >= 0)
+        self._plain_t = t_of[self._plain]
+
+    def own_prior(self):
+        """The window's own prior at its eliminated end, ``(z_bar, g, H)`` over (x, ba), or None."""
+        st = self.start
+        if st is None:
+            return None
+        n_a = st.var_idx.shape[1]
+        th = self.p[st.par_idx[0]]
+        return th[:n_a], th[n_a : 2 * n_a], th[2 * n_a :].reshape(n_a, n_a).T
+
+    def _tangent(self, j: int, i: int) -> np.ndarray:
+        """T (n_cols x n_tan): tangent perturbations onto the columns (x_j, x_i, ba)."""
+        T = np.zeros((self.n_cols, self.n_tan))
+        T[self._plain, self._plain_t] = 1.0
+        x, S = self.x, self.step
+        for c, t in self._q_blocks:
+            k = j if c < S else i
+            if 0 <= k < self.layout.n_inst:
+                xc = k * S + c % S
+                T[c : c + 4, t : t + 3] = quat_tangent(x[xc : xc + 4])
+        return T
+
+    def information(self, j: int, prior=None, neighbour: bool = True):
+        """``(Lam, g, A)`` of instant j's factors (plus ``prior``, ``(z_bar, g, H)`` in x-space
+        over (x_j, ba)) in the tangent space of (x_j, x_i, ba), or of (x_j, ba) without
+        ``neighbour`` (then the factors reaching x_i are left out too)."""
+        S, x = self.step, self.x
+        JtJ = np.zeros((self.n_cols, self.n_cols))
+        Jtr = np.zeros(self.n_cols)
+        A_rows = []
+        for kind, order, bounds, col, val, jac, nb, repeats in self._parts:
+            r = order[bounds[j] : bounds[j + 1]]
+            if not neighbour:
+                r = r[~nb[r]]
+            if not len(r):
+                continue
+            m, n_out, _ = jac[r].shape
+            B = np.zeros((m, n_out, self.n_cols))
+            at = (np.arange(m)[:, None, None], np.arange(n_out)[None, :, None], col[r][:, None, :])
+            if repeats:  # a variable listed twice by the stage: its columns accumulate
+                np.add.at(B, at, jac[r])
+            else:
+                B[at] = jac[r]
+            B = B.reshape(m * n_out, self.n_cols)
+            if kind == "constraint":
+                A_rows.append(B)
+            else:
+                JtJ += B.T @ B
+                Jtr += B.T @ val[r].ravel()
+        zi = np.r_[0:S, 2 * S : self.n_cols]  # (x_j, ba) among the columns
+        if prior is not None:
+            zb, ga, Ha = prior
+            xz = np.concatenate([x[self.layout.step_idx(j)], x[self.idx_ba]])
+            JtJ[np.ix_(zi, zi)] += Ha
+            Jtr[zi] += Ha @ (xz - zb) + ga
+        i = j - 1 if self.reverse else j + 1
+        T = self._tangent(j, i)
+        A = np.vstack(A_rows) if A_rows else np.zeros((0, self.n_cols))
+        if not neighbour:
+            ti = np.r_[0 : self.n0, self.n0 + self.n0 : self.n_tan]
+            T = T[np.ix_(zi, ti)]
+            JtJ, Jtr, A = JtJ[np.ix_(zi, zi)], Jtr[zi], A[:, zi]
+        return T.T @ JtJ @ T, T.T @ Jtr, A @ T
+
+    def eliminate(self, j: int, prior=None):
+        """The prior ``(z_bar, g, H)`` on (x_i, ba) after eliminating instant j (module
+        docstring), from its factors and ``prior`` (x-space, over (x_j, ba))."""
+        Lam, grad, A = self.information(j, prior)
+        Lm, gm = marginal_information(Lam, A[:, : self.n0], self.n0, g=grad)
+        i = j - 1 if self.reverse else j + 1
+        z_bar = np.concatenate([self.x[self.layout.step_idx(i)], self.x[self.idx_ba]])
+        Pm = error_map(z_bar, self.ns, self.layout.extra_step)
+        return z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm
+
+    def covariance(self, j: int, prior=None) -> np.ndarray:
+        """Covariance (tangent space: per sensor dp, dv, dtheta, dbw; the per-instant extras;
+        then dba) of instant j from ``prior`` on (x_j, ba) and the factors of j alone, with its
+        hard constraints."""
+        Lam, _, A = self.information(j, prior, neighbour=False)
+        N = null_space(A, Lam.shape[0])
+        return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
