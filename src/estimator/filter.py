@@ -136,6 +136,14 @@ def _innovation_chi2(prob, x0, p, local: int, P_pos, gnss, k: int, sigmas=None) 
     return float(r @ np.linalg.solve(S, r))
 
 
+#: MUMPS settings for the filter's windows (a raw ``solver_options.ipopt`` entry overrides them):
+#: the approximate minimum degree ordering instead of IPOPT's automatic choice (METIS here).
+#: On a 1,022-variable window the ordering is redone at every call, and AMD's is cheaper:
+#: 36 against 45 ms of CPU for the same 5 iterations, the same solution to 3e-13
+#: (docs/filter.md). The smoother keeps METIS, the better ordering for long horizons.
+FILTER_MUMPS = {"mumps": {"mumps_pivot_order": 0}}
+
+
 class StepClock:
     """Wall and CPU (this thread's) time of each part of each filter step, in ms."""
 
@@ -191,7 +199,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         max_iter=cfg.filter_max_iter,
         tol=cfg.filter_tol,
         acceptable_tol=max(cfg.filter_tol, cfg.solver_options.acceptable_tol),
-        ipopt={"acceptable_iter": 1, **cfg.solver_options.ipopt},
+        ipopt={"acceptable_iter": 1, **FILTER_MUMPS.get(cfg.solver_options.linear_solver, {}), **cfg.solver_options.ipopt},
         max_time_s=0.0,
     )
     cache: dict = {}
