@@ -53,7 +53,8 @@ def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior
     """Prior ``(z_bar, g, H)`` on (x_{j+1}, ba) after eliminating window instant j (module
     docstring): ``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` in x-space.
     ``prior`` over (x_j, ba) replaces the window's own arrival prior (used at j = 0 without it);
-    ``drop_ba_priors``: the window starts the recording (its bias priors are eliminated too)."""
+    ``drop_ba_priors``: the window starts the recording (its bias priors are eliminated with
+    instant 0)."""
     lin = StepLinearization(problem, x, p, [j], first_window=drop_ba_priors)
     return lin.eliminate(j, _prior_at(lin, j, prior))
 
