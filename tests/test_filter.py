@@ -153,3 +153,66 @@ def test_arrival_prior_reproduces_the_longer_window(short):
     # the dropped factors at the two-instant window's solution is the only approximation
     for s in ("pelvis", "foot_l"):
         assert np.abs(a[s]["p"][-1] - b[s]["p"][-1]).max() < 0.02, s
+
+
+def _turn(z: np.ndarray, ns: int, psi: float) -> np.ndarray:
+    """The instant state z (per sensor p, v, q, bw; then extras) turned by psi about the
+    vertical through the first sensor's position."""
+    from gnssmocap.models.rotations import quat_mul
+
+    c, s = np.cos(psi), np.sin(psi)
+    G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    qg = np.array([np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)])
+    out = z.copy()
+    p0 = z[0:3].copy()
+    for i in range(ns):
+        o = 13 * i
+        out[o : o + 3] = p0 + G @ (z[o : o + 3] - p0)
+        out[o + 3 : o + 6] = G @ z[o + 3 : o + 6]
+        out[o + 6 : o + 10] = quat_mul(qg, z[o + 6 : o + 10])
+    return out
+
+
+def test_heading_direction_is_the_turn_of_the_whole_body():
+    """u of ``heading_direction`` is the derivative of turning every sensor about the vertical,
+    in the tangent coordinates the marginalisation uses (right perturbations of q)."""
+    from types import SimpleNamespace
+
+    from gnssmocap.estimator.filter import heading_direction
+    from gnssmocap.models.rotations import quat_mul, quat_normalize
+
+    rng = np.random.default_rng(3)
+    ns, ne = 3, 3
+    z = np.concatenate([np.r_[rng.normal(size=3) * 5, rng.normal(size=3), quat_normalize(rng.normal(size=4)),
+                              rng.normal(size=3) * 1e-3] for _ in range(ns)] + [rng.normal(size=ne)])
+    lay = SimpleNamespace(sensors=("a", "b", "c"), extra_step=ne)
+    u = heading_direction(lay, z)
+    h = 1e-6
+    zp, zm = _turn(z, ns, h), _turn(z, ns, -h)
+    for i in range(ns):
+        o, r = 13 * i, 12 * i
+        assert np.allclose((zp[o : o + 6] - zm[o : o + 6]) / (2 * h), u[r : r + 6], atol=1e-6)
+        q = z[o + 6 : o + 10]
+        dq = quat_mul(np.r_[q[0], -q[1:]], zp[o + 6 : o + 10])  # q^* ⊗ q(turned): Exp(dtheta)
+        assert np.allclose(2 * dq[1:] / h, u[r + 6 : r + 9], atol=1e-5)
+        assert np.allclose(u[r + 9 : r + 12], 0.0)
+    assert np.allclose(u[12 * ns :], 0.0)  # the GNSS error lives in L, not on the body
+
+
+def test_transport_heading_maps_the_heading_direction_and_nothing_else():
+    from gnssmocap.estimator.filter import transport_heading
+
+    rng = np.random.default_rng(4)
+    B = np.eye(6) + 0.1 * rng.normal(size=(6, 6))
+    u_now, u_prior = rng.normal(size=6), rng.normal(size=6)
+    Bt = transport_heading(B, u_prior, u_now)
+    assert np.allclose(Bt @ u_now, u_prior)
+    w = rng.normal(size=6)
+    w -= (w @ u_now) / (u_now @ u_now) * u_now
+    assert np.allclose(Bt @ w, B @ w)
+    # so a prior with no information along its own heading direction gives none along the
+    # current one, however far the two linearisation points are apart
+    Lam = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    Lam = Lam - np.outer(Lam @ u_prior, Lam @ u_prior) / (u_prior @ Lam @ u_prior)
+    assert abs(u_now @ (Bt.T @ Lam @ Bt) @ u_now) < 1e-9
+    assert abs(u_now @ (B.T @ Lam @ B) @ u_now) > 1e-3

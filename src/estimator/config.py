@@ -316,6 +316,12 @@ class EstimatorConfig:
     filter_max_iter: int = 10
     filter_tol: float = 1e-6
     filter_covariance: bool = True
+    #: the filter's marginalisations carry the arrival prior's heading direction onto the
+    #: current estimate's (``filter.transport_heading``): a prior linearised at an earlier
+    #: estimate then adds no information on the heading, which only the fixes (and the
+    #: initial-orientation prior) observe. False: the plain linearisation, whose spurious heading
+    #: information at the start of walking took the filter 15 deg off (docs/gnss-error.md)
+    filter_heading_transport: bool = True
     #: the stance-height prior in the filter (its node form: each stance against the filter's
     #: own estimate of the previous one, held fixed). Off by default: that estimate is taken as
     #: a measurement, and the filter's pelvis covariance becomes overconfident (NEES ~9e4 against

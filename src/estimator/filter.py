@@ -29,6 +29,26 @@ The next window's arrival cost is 1/2 e^T Lambda_m e + g_m^T e with e the error 
 (x_{s+1}, ba) about the window's solution; e is linear in the variables (qerr is linear in
 q), so it is written as a quadratic form in the decision variables (``problem._arrival_fun``). On a linear-Gaussian problem this is exactly the
 corresponding block of the full-problem posterior information (tests/test_filter.py).
+
+Heading
+-------
+Every term but the GNSS fixes, the magnetometer and the initial priors is invariant under a
+turn of the whole body about the vertical (gravity is vertical): without fixes the heading is
+unobservable. Linearised at one point, those terms carry no information along the turn's
+direction u (``heading_direction``: dp = z x (p - p_0), dv = z x v, dtheta = R^T z). The
+arrival prior, though, was linearised at the previous window's estimate z_bar, and the next
+marginalisation combines it with terms linearised at the current estimate x_s; its null
+direction u(z_bar) is not u(x_s) (the v in dv = z x v differs by the window's correction of
+the velocity, large against |v| as walking starts), so every step adds spurious heading
+information, of the size of (the correction)^2 x (the velocity's information). On a simulated
+walk without GNSS the filter's reported heading sigma fell from 3.8 to 0.9 deg within 2 s of
+walking, its heading ran 15 deg off, and the fixes, then taken as wrong, could not pull it back
+(docs/gnss-error.md). With ``filter_heading_transport`` (default) the prior's map from the
+current tangent coordinates to its error coordinates, B = P(z_bar) T(x_s), gets the rank-one
+correction that takes u(x_s) onto u(z_bar) and leaves the directions orthogonal to u(x_s)
+alone (``transport_heading``), as an observability-constrained EKF keeps the propagated
+unobservable direction: the prior then gives exactly its own heading information, the
+initial prior's and the fixes', whatever the two linearisation points.
 """
 
 from __future__ import annotations
@@ -83,12 +103,50 @@ def _null_space(A: np.ndarray, n: int) -> np.ndarray:
     return scipy.linalg.null_space(A, rcond=1e-10)
 
 
-def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, drop_ba_priors: bool, last: bool):
+def heading_direction(layout, z: np.ndarray) -> np.ndarray:
+    """The global-heading direction u at the instant state z = [per sensor p, v, q, bw, then
+    the per-instant extras] in its tangent space (per sensor dp, dv, dtheta, dbw, then the
+    extras): the first-order change of z when the whole body is turned by one radian about the
+    vertical of L through the first sensor's position,
+    ``dp_i = z_L x (p_i - p_0)``, ``dv_i = z_L x v_i``, ``dtheta_i = R_i^T z_L`` (right
+    perturbations), biases and extras (the GNSS error lives in L, not on the body) unchanged.
+
+    Every term but the GNSS fixes, the magnetometer and the initial orientation and position
+    priors is invariant under that turn (gravity is vertical), so without those the heading is
+    unobservable and no linearisation of the other terms may carry information along u."""
+    ns = len(layout.sensors)
+    zh = np.array([0.0, 0.0, 1.0])
+    u = np.zeros(12 * ns + layout.extra_step)
+    c = z[0:3]
+    for i in range(ns):
+        o, r = 13 * i, 12 * i
+        R = quat_to_matrix(quat_normalize(z[o + 6 : o + 10]))
+        u[r : r + 3] = np.cross(zh, z[o : o + 3] - c)
+        u[r + 3 : r + 6] = np.cross(zh, z[o + 3 : o + 6])
+        u[r + 6 : r + 9] = R.T @ zh
+    return u
+
+
+def transport_heading(B: np.ndarray, u_prior: np.ndarray, u_now: np.ndarray) -> np.ndarray:
+    """Map B (error coordinates of a prior linearised at z_bar <- tangent coordinates at the
+    current state) corrected by the rank-one term that takes the heading direction at the
+    current state, ``u_now``, onto the prior's own, ``u_prior``: ``B' u_now = u_prior``, B
+    unchanged on the directions orthogonal to ``u_now`` (module docstring, "Heading")."""
+    nn = float(u_now @ u_now)
+    if nn <= 0.0:
+        return B
+    return B + np.outer(u_prior - B @ u_now, u_now) / nn
+
+
+def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, drop_ba_priors: bool, last: bool,
+                       heading_transport: bool = False):
     """Gauss-Newton information of the factors that touch window instant j and reach no
     earlier instant, in the tangent space of (x_j[, x_{j+1}], ba), plus the hard constraints.
 
     ``prior``: ``(z_bar, g, H)`` in x-space over (x_j, ba) used instead of the window's own
-    arrival stage (the covariance recursion), or None.
+    arrival stage (the covariance recursion), or None. ``heading_transport``: the prior's
+    heading direction is carried onto the current state's (``transport_heading``), so that a
+    prior linearised at another estimate adds no information on the unobservable heading.
     """
     L = problem.layout
     nlp = problem.nlp
@@ -104,7 +162,7 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
     if prior is not None:
         zb, ga, Ha = prior
         vi = np.concatenate([idx_j, idx_ba])
-        H_arr = (vi, Ha, Ha @ (x[vi] - zb) + ga)
+        H_arr = (vi, Ha, Ha @ (x[vi] - zb) + ga, zb)
     for st in nlp.stages:
         if st.name == "quat_norm":
             continue
@@ -114,7 +172,7 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
                 th = p[st.par_idx[0]]
                 zb, ga, Ha = th[:n_a], th[n_a : 2 * n_a], th[2 * n_a :].reshape(n_a, n_a).T
                 vi = st.var_idx[0]
-                H_arr = (vi, Ha, Ha @ (x[vi] - zb) + ga)
+                H_arr = (vi, Ha, Ha @ (x[vi] - zb) + ga, zb)
             continue
         if st.kind == "constraint" and not np.all(st.lbg == st.ubg):
             continue  # inequalities (leg length, hip bounds) are inactive in the normal range
@@ -142,18 +200,39 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
     Lam = J.T @ J
     grad = J.T @ r
     if H_arr is not None:
-        vi, H, g_x = H_arr
+        vi, H, g_x, _ = H_arr
         Ta = T[colpos[vi]]
-        Lam += Ta.T @ H @ Ta
-        grad += Ta.T @ g_x
+        if heading_transport:
+            # H = P^T Lambda P and g_x = P^T (Lambda e0 + g_e) with P = error_map(z_bar): work in
+            # the prior's error coordinates, where its heading direction is u(z_bar)
+            ns = len(L.sensors)
+            zb = H_arr[3]
+            P = error_map(zb, ns, L.extra_step)
+            Pp = np.linalg.pinv(P)
+            Lam_e = Pp.T @ H @ Pp
+            g_e = Pp.T @ g_x
+            n_s = 12 * ns + L.extra_step
+            u_now = np.zeros(T.shape[1])
+            u_now[:n_s] = heading_direction(L, x[idx_j])
+            u_prior = np.zeros(P.shape[0])
+            u_prior[:n_s] = heading_direction(L, zb[: 13 * ns + L.extra_step])
+            B = transport_heading(P @ Ta, u_prior, u_now)
+            Lam += B.T @ Lam_e @ B
+            grad += B.T @ g_e
+        else:
+            Lam += Ta.T @ H @ Ta
+            grad += Ta.T @ g_x
     return Lam, grad, A
 
 
-def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior=None, drop_ba_priors: bool = False):
+def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior=None, drop_ba_priors: bool = False,
+                        heading_transport: bool = False):
     """Prior ``(z_bar, g, H)`` on (x_{j+1}, ba) after eliminating window instant j (module
-    docstring): ``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` in x-space."""
+    docstring): ``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` in x-space.
+    ``heading_transport``: see ``_linearize_instant``."""
     L = problem.layout
-    Lam, grad, A = _linearize_instant(problem, x, p, j, prior, drop_ba_priors, last=False)
+    Lam, grad, A = _linearize_instant(problem, x, p, j, prior, drop_ba_priors, last=False,
+                                      heading_transport=heading_transport)
     n0 = 12 * len(L.sensors) + L.extra_step
     Lm, gm = marginal_information(Lam, A[:, :n0], n0, g=grad)
     idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
@@ -162,16 +241,16 @@ def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior
     return z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm
 
 
-def marginalize_first(problem, x: np.ndarray, p: np.ndarray, drop_ba_priors: bool):
+def marginalize_first(problem, x: np.ndarray, p: np.ndarray, drop_ba_priors: bool, heading_transport: bool = False):
     """The next window's arrival prior: eliminate the window's first instant (see
     ``marginalize_instant``)."""
-    return marginalize_instant(problem, x, p, 0, None, drop_ba_priors)
+    return marginalize_instant(problem, x, p, 0, None, drop_ba_priors, heading_transport)
 
 
-def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior) -> np.ndarray:
+def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior, heading_transport: bool = False) -> np.ndarray:
     """Covariance (tangent space: per sensor dp, dv, dtheta, dbw; then dba) of window instant j
     from a prior on (x_j, ba) and the factors at j, with the hard constraints at j."""
-    Lam, _, A = _linearize_instant(problem, x, p, j, prior, False, last=True)
+    Lam, _, A = _linearize_instant(problem, x, p, j, prior, False, last=True, heading_transport=heading_transport)
     N = _null_space(A, Lam.shape[0])
     return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
 
@@ -342,6 +421,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     cov_p = np.full((K1, 3, 3), np.nan)
     cov_h = np.full(K1, np.nan)
     markov = spec1.gnss_error == "markov"
+    ht = cfg.filter_heading_transport
     cov_fix = np.full((K1, 3, 3), np.nan)  # markov: pelvis + GNSS error state (the gate's)
     if markov:
         gm = gnss_error_params(cfg.sigmas, T)
@@ -454,17 +534,18 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 h_latest[sn][s : k + 1] = st[sn]["p"][:, 2]
         # the next window slides: marginalise this window's first state
         if k + 1 < K1 and max(0, k + 1 - Lw) == s + 1:
-            arrival = marginalize_first(prob, x, p, drop_ba_priors=not use_arrival)
+            arrival = marginalize_first(prob, x, p, drop_ba_priors=not use_arrival, heading_transport=ht)
         if covariance:
             # a one-step recursion on the filter's own estimates: the prior on x_k from
             # everything before k, then the factors at k (module docstring)
             jl = n - 1
             if k == 1:
-                cov0 = covariance_at(prob, x, p, 0, None)
+                cov0 = covariance_at(prob, x, p, 0, None, ht)
                 cov_p[0], cov_h[0] = pelvis_covariance(cov0, sensors, st[cov_sensor]["q"][0], pre.mounts[cov_sensor], cov_sensor)
             if k > 0:
-                run_prior = marginalize_instant(prob, x, p, jl - 1, run_prior, drop_ba_priors=(k == 1))
-            cov = covariance_at(prob, x, p, jl, run_prior)
+                run_prior = marginalize_instant(prob, x, p, jl - 1, run_prior, drop_ba_priors=(k == 1),
+                                                heading_transport=ht)
+            cov = covariance_at(prob, x, p, jl, run_prior, ht)
             cpos, hvar = pelvis_covariance(cov, sensors, st[cov_sensor]["q"][-1], pre.mounts[cov_sensor], cov_sensor)
             if markov:
                 cov_fix[k] = fix_covariance(cov, sensors, st[cov_sensor]["q"][-1], pre.mounts[cov_sensor], cov_sensor)
