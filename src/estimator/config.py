@@ -321,7 +321,7 @@ class EstimatorConfig:
     #: estimate then adds no information on the heading, which only the fixes (and the
     #: initial-orientation prior) observe. False: the plain linearisation, whose spurious heading
     #: information at the start of walking took the filter 15 deg off (docs/gnss-error.md)
-    filter_heading_transport: bool = True
+    filter_heading_transport: bool = False
     #: the stance-height prior in the filter (its node form: each stance against the filter's
     #: own estimate of the previous one, held fixed). Off by default: that estimate is taken as
     #: a measurement, and the filter's pelvis covariance becomes overconfident (NEES ~9e4 against
