@@ -197,6 +197,13 @@ def test_heading_direction_is_the_turn_of_the_whole_body():
         assert np.allclose(2 * dq[1:] / h, u[r + 6 : r + 9], atol=1e-5)
         assert np.allclose(u[r + 9 : r + 12], 0.0)
     assert np.allclose(u[12 * ns :], 0.0)  # the GNSS error lives in L, not on the body
+    # about another vertical axis: the same turn plus a translation of every position
+    c = np.array([10.0, -4.0, 1.0])
+    uc = heading_direction(lay, z, c)
+    for i in range(ns):
+        r = 12 * i
+        assert np.allclose(uc[r : r + 3] - u[r : r + 3], np.cross([0.0, 0.0, 1.0], z[0:3] - c))
+        assert np.allclose(uc[r + 3 : r + 12], u[r + 3 : r + 12])
 
 
 def test_transport_heading_maps_the_heading_direction_and_nothing_else():
@@ -216,3 +223,19 @@ def test_transport_heading_maps_the_heading_direction_and_nothing_else():
     Lam = Lam - np.outer(Lam @ u_prior, Lam @ u_prior) / (u_prior @ Lam @ u_prior)
     assert abs(u_now @ (Bt.T @ Lam @ Bt) @ u_now) < 1e-9
     assert abs(u_now @ (B.T @ Lam @ B) @ u_now) > 1e-3
+
+
+@pytest.mark.slow
+def test_without_fixes_the_heading_gains_no_information_through_walking():
+    """Contacts only: nothing observes the heading beyond the initial-orientation priors, so
+    the filter's reported pelvis heading sigma must stay above theirs on the whole body's turn,
+    ``init_heading_deg / sqrt(sensors)`` (walking only ties the sensors' headings together),
+    while with the plain linearisation it fell from 3.8 to ~0.8 deg within 3 s."""
+    s = simulate(SimConfig(scenario="walking", seed=1, still_s=5.0, duration_s=14.0))
+    cfg = api.EstimatorConfig(solver="filter", filter_heading_transport=True).with_terms(gnss_position=False,
+                                                                                      gnss_velocity=False)
+    est = api.estimate(s, cfg)
+    sig = np.sqrt(est.covariance["pelvis_heading_var_rad2"])
+    floor = np.radians(cfg.sigmas.init_heading_deg) / np.sqrt(len(s.imus))
+    walking = sig[est.t_s > 7.0].min()
+    assert walking > 0.95 * floor, (np.degrees(floor), np.degrees(walking))

@@ -103,12 +103,12 @@ def _null_space(A: np.ndarray, n: int) -> np.ndarray:
     return scipy.linalg.null_space(A, rcond=1e-10)
 
 
-def heading_direction(layout, z: np.ndarray) -> np.ndarray:
+def heading_direction(layout, z: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:
     """The global-heading direction u at the instant state z = [per sensor p, v, q, bw, then
     the per-instant extras] in its tangent space (per sensor dp, dv, dtheta, dbw, then the
     extras): the first-order change of z when the whole body is turned by one radian about the
-    vertical of L through the first sensor's position,
-    ``dp_i = z_L x (p_i - p_0)``, ``dv_i = z_L x v_i``, ``dtheta_i = R_i^T z_L`` (right
+    vertical of L through ``centre`` (m, L; default the first sensor's position p_0),
+    ``dp_i = z_L x (p_i - centre)``, ``dv_i = z_L x v_i``, ``dtheta_i = R_i^T z_L`` (right
     perturbations), biases and extras (the GNSS error lives in L, not on the body) unchanged.
 
     Every term but the GNSS fixes, the magnetometer and the initial orientation and position
@@ -117,7 +117,7 @@ def heading_direction(layout, z: np.ndarray) -> np.ndarray:
     ns = len(layout.sensors)
     zh = np.array([0.0, 0.0, 1.0])
     u = np.zeros(12 * ns + layout.extra_step)
-    c = z[0:3]
+    c = z[0:3] if centre is None else np.asarray(centre, float)
     for i in range(ns):
         o, r = 13 * i, 12 * i
         R = quat_to_matrix(quat_normalize(z[o + 6 : o + 10]))
@@ -213,9 +213,13 @@ def _linearize_instant(problem, x: np.ndarray, p: np.ndarray, j: int, prior, dro
             g_e = Pp.T @ g_x
             n_s = 12 * ns + L.extra_step
             u_now = np.zeros(T.shape[1])
-            u_now[:n_s] = heading_direction(L, x[idx_j])
+            # one centre for every step, the origin of L (the first fix): per-instant centres
+            # differ by the step's displacement, and that translation, which the position
+            # information prices, made spurious heading information again
+            centre = np.zeros(3)
+            u_now[:n_s] = heading_direction(L, x[idx_j], centre)
             u_prior = np.zeros(P.shape[0])
-            u_prior[:n_s] = heading_direction(L, zb[: 13 * ns + L.extra_step])
+            u_prior[:n_s] = heading_direction(L, zb[: 13 * ns + L.extra_step], centre)
             B = transport_heading(P @ Ta, u_prior, u_now)
             Lam += B.T @ Lam_e @ B
             grad += B.T @ g_e
