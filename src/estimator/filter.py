@@ -48,7 +48,10 @@ current tangent coordinates to its error coordinates, B = P(z_bar) T(x_s), gets 
 correction that takes u(x_s) onto u(z_bar) and leaves the directions orthogonal to u(x_s)
 alone (``transport_heading``), as an observability-constrained EKF keeps the propagated
 unobservable direction: the prior then gives exactly its own heading information, the
-initial prior's and the fixes', whatever the two linearisation points.
+initial prior's and the fixes', whatever the two linearisation points. The turn is about one
+vertical axis for every step, the origin of L: about each instant's own position, the two
+instants of a marginalisation would differ by a translation, which the position information
+prices, and the spurious information came back.
 """
 
 from __future__ import annotations
