@@ -30,6 +30,7 @@ import scipy.linalg
 
 from gnssmocap.errors import InputError
 from gnssmocap.estimator.assembly import irls_weight
+from gnssmocap.models.rotations import quat_normalize, quat_to_matrix
 
 
 def quat_tangent(q: np.ndarray) -> np.ndarray:
@@ -94,12 +95,17 @@ class StepLinearization:
     (forward only). Quaternion norms are left out (tangent parameterisation), and so are
     inequality constraints (inactive in the normal range). ``dropped`` counts the factors of
     the instants left out because they reach over more than one step (the stance-height
-    pairs).
+    pairs). ``heading_transport``: a prior given to ``information`` enters with its heading
+    direction carried onto the current estimate's (``transport_heading``; the filter's module
+    docstring, "Heading"), so that a prior linearised at another estimate adds no information on
+    the heading that nothing but the fixes and the initial priors observes.
     """
 
-    def __init__(self, problem, x: np.ndarray, p: np.ndarray, steps, first_window: bool = False, reverse: bool = False):
+    def __init__(self, problem, x: np.ndarray, p: np.ndarray, steps, first_window: bool = False, reverse: bool = False,
+                 heading_transport: bool = False):
         nlp, L = problem.nlp, problem.layout
         self.layout, self.x, self.p, self.reverse = L, x, p, reverse
+        self.heading_transport = heading_transport
         self.ns = len(L.sensors)
         self.step = S = L.per_step
         self.idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
@@ -226,7 +232,8 @@ class StepLinearization:
                 JtJ += B.T @ B
                 Jtr += B.T @ val[r].ravel()
         zi = np.r_[0:S, 2 * S : self.n_cols]  # (x_j, ba) among the columns
-        if prior is not None:
+        transport = prior is not None and self.heading_transport
+        if prior is not None and not transport:
             zb, ga, Ha = prior
             xz = np.concatenate([x[self.layout.step_idx(j)], x[self.idx_ba]])
             JtJ[np.ix_(zi, zi)] += Ha
@@ -238,7 +245,36 @@ class StepLinearization:
             ti = np.r_[0 : self.n0, self.n0 + self.n0 : self.n_tan]
             T = T[np.ix_(zi, ti)]
             JtJ, Jtr, A = JtJ[np.ix_(zi, zi)], Jtr[zi], A[:, zi]
-        return T.T @ JtJ @ T, T.T @ Jtr, A @ T
+        Lam, grad = T.T @ JtJ @ T, T.T @ Jtr
+        if transport:
+            Ta = T[zi] if neighbour else T
+            dL, dg = self._transported_prior(j, prior, Ta)
+            Lam, grad = Lam + dL, grad + dg
+        return Lam, grad, A @ T
+
+    def _transported_prior(self, j: int, prior, Ta: np.ndarray):
+        """The prior ``(z_bar, g, H)`` (x-space over (x_j, ba)) in the tangent coordinates of
+        ``Ta`` (its rows: the prior's x-space columns), with its heading direction carried onto
+        the current estimate's. H = P^T Lambda P and its gradient P^T (Lambda e0 + g_e), with
+        P = error_map(z_bar): in the prior's error coordinates its heading direction is
+        u(z_bar); the map B = P Ta from the current tangent coordinates gets the rank-one
+        correction taking u(x_j) onto it. The turn is about the vertical through the origin of
+        L for every step (per-instant centres differ by the step's displacement, which the
+        position information prices, and brought the spurious information back)."""
+        zb, ga, Ha = prior
+        L, x = self.layout, self.x
+        xz = np.concatenate([x[L.step_idx(j)], x[self.idx_ba]])
+        P = error_map(zb, self.ns, L.extra_step)
+        Pp = np.linalg.pinv(P)
+        Lam_e = Pp.T @ Ha @ Pp
+        g_e = Pp.T @ (Ha @ (xz - zb) + ga)
+        centre = np.zeros(3)
+        u_now = np.zeros(Ta.shape[1])
+        u_now[: self.n0] = heading_direction(L, xz, centre)
+        u_prior = np.zeros(P.shape[0])
+        u_prior[: self.n0] = heading_direction(L, zb, centre)
+        B = transport_heading(P @ Ta, u_prior, u_now)
+        return B.T @ Lam_e @ B, B.T @ g_e
 
     def eliminate(self, j: int, prior=None):
         """The prior ``(z_bar, g, H)`` on (x_i, ba) after eliminating instant j (module
@@ -257,3 +293,39 @@ class StepLinearization:
         Lam, _, A = self.information(j, prior, neighbour=False)
         N = null_space(A, Lam.shape[0])
         return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
+
+
+def heading_direction(layout, z: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:
+    """The global-heading direction u at the instant state z = [per sensor p, v, q, bw, then
+    the per-instant extras] (further entries, e.g. the biases, ignored) in its tangent space
+    (per sensor dp, dv, dtheta, dbw, then the extras): the first-order change of z when the
+    whole body is turned by one radian about the vertical of L through ``centre`` (m, L;
+    default the first sensor's position p_0), ``dp_i = z_L x (p_i - centre)``,
+    ``dv_i = z_L x v_i``, ``dtheta_i = R_i^T z_L`` (right perturbations), biases and extras (the
+    GNSS error lives in L, not on the body) unchanged.
+
+    Every term but the GNSS fixes, the magnetometer and the initial orientation and position
+    priors is invariant under that turn (gravity is vertical), so without those the heading is
+    unobservable and no linearisation of the other terms may carry information along u."""
+    ns = len(layout.sensors)
+    zh = np.array([0.0, 0.0, 1.0])
+    u = np.zeros(12 * ns + layout.extra_step)
+    c = z[0:3] if centre is None else np.asarray(centre, float)
+    for i in range(ns):
+        o, r = 13 * i, 12 * i
+        R = quat_to_matrix(quat_normalize(z[o + 6 : o + 10]))
+        u[r : r + 3] = np.cross(zh, z[o : o + 3] - c)
+        u[r + 3 : r + 6] = np.cross(zh, z[o + 3 : o + 6])
+        u[r + 6 : r + 9] = R.T @ zh
+    return u
+
+
+def transport_heading(B: np.ndarray, u_prior: np.ndarray, u_now: np.ndarray) -> np.ndarray:
+    """Map B (error coordinates of a prior linearised at z_bar <- tangent coordinates at the
+    current state) corrected by the rank-one term that takes the heading direction at the
+    current state, ``u_now``, onto the prior's own, ``u_prior``: ``B' u_now = u_prior``, B
+    unchanged on the directions orthogonal to ``u_now``."""
+    nn = float(u_now @ u_now)
+    if nn <= 0.0:
+        return B
+    return B + np.outer(u_prior - B @ u_now, u_now) / nn

@@ -29,6 +29,29 @@ The next window's arrival cost is 1/2 e^T Lambda_m e + g_m^T e with e the error 
 (x_{s+1}, ba) about the window's solution; e is linear in the variables (qerr is linear in
 q), so it is written as a quadratic form in the decision variables (``problem._arrival_fun``). On a linear-Gaussian problem this is exactly the
 corresponding block of the full-problem posterior information (tests/test_filter.py).
+
+Heading
+-------
+Every term but the GNSS fixes, the magnetometer and the initial priors is invariant under a
+turn of the whole body about the vertical (gravity is vertical): without fixes the heading is
+unobservable. Linearised at one point, those terms carry no information along the turn's
+direction u (``heading_direction``: dp = z x (p - p_0), dv = z x v, dtheta = R^T z). The
+arrival prior, though, was linearised at the previous window's estimate z_bar, and the next
+marginalisation combines it with terms linearised at the current estimate x_s; its null
+direction u(z_bar) is not u(x_s) (the v in dv = z x v differs by the window's correction of
+the velocity, large against |v| as walking starts), so every step adds spurious heading
+information, of the size of (the correction)^2 x (the velocity's information). On a simulated
+walk without GNSS the filter's reported heading sigma fell from 3.8 to 0.9 deg within 2 s of
+walking, its heading ran 15 deg off, and the fixes, then taken as wrong, could not pull it back
+(docs/gnss-error.md). With ``filter_heading_transport`` (off by default) the prior's map from the
+current tangent coordinates to its error coordinates, B = P(z_bar) T(x_s), gets the rank-one
+correction that takes u(x_s) onto u(z_bar) and leaves the directions orthogonal to u(x_s)
+alone (``transport_heading``), as an observability-constrained EKF keeps the propagated
+unobservable direction: the prior then gives exactly its own heading information, the
+initial prior's and the fixes', whatever the two linearisation points. The turn is about one
+vertical axis for every step, the origin of L: about each instant's own position, the two
+instants of a marginalisation would differ by a translation, which the position information
+prices, and the spurious information came back.
 """
 
 from __future__ import annotations
@@ -40,7 +63,8 @@ import numpy as np
 
 from gnssmocap.estimator import interrupt
 
-from gnssmocap.estimator.elimination import StepLinearization, error_map, marginal_information, quat_tangent  # noqa: F401 (re-exported)
+from gnssmocap.estimator.elimination import (StepLinearization, error_map, heading_direction,  # noqa: F401 (re-exported)
+                                             marginal_information, quat_tangent, transport_heading)
 from gnssmocap.estimator.estimate import (Estimate, antenna_lever_arm, gnss_gate, gnss_residuals, initial_priors,
                                           make_estimate, prepare_problem)
 from gnssmocap.estimator.problem import gnss_error_params, gnss_white_sigmas
@@ -49,26 +73,28 @@ from gnssmocap.models.frames import GRAVITY_L
 from gnssmocap.models.rotations import quat_mul, quat_normalize, quat_to_matrix, skew
 
 
-def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior=None, drop_ba_priors: bool = False):
+def marginalize_instant(problem, x: np.ndarray, p: np.ndarray, j: int = 0, prior=None, drop_ba_priors: bool = False,
+                        heading_transport: bool = False):
     """Prior ``(z_bar, g, H)`` on (x_{j+1}, ba) after eliminating window instant j (module
     docstring): ``f(z) = 1/2 (z - z_bar)^T H (z - z_bar) + g^T (z - z_bar)`` in x-space.
     ``prior`` over (x_j, ba) replaces the window's own arrival prior (used at j = 0 without it);
     ``drop_ba_priors``: the window starts the recording (its bias priors are eliminated with
-    instant 0)."""
-    lin = StepLinearization(problem, x, p, [j], first_window=drop_ba_priors)
+    instant 0); ``heading_transport``: the prior's heading direction is carried onto the
+    current estimate's (module docstring, "Heading")."""
+    lin = StepLinearization(problem, x, p, [j], first_window=drop_ba_priors, heading_transport=heading_transport)
     return lin.eliminate(j, _prior_at(lin, j, prior))
 
 
-def marginalize_first(problem, x: np.ndarray, p: np.ndarray, drop_ba_priors: bool):
+def marginalize_first(problem, x: np.ndarray, p: np.ndarray, drop_ba_priors: bool, heading_transport: bool = False):
     """The next window's arrival prior: eliminate the window's first instant (see
     ``marginalize_instant``)."""
-    return marginalize_instant(problem, x, p, 0, None, drop_ba_priors)
+    return marginalize_instant(problem, x, p, 0, None, drop_ba_priors, heading_transport)
 
 
-def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior) -> np.ndarray:
+def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior, heading_transport: bool = False) -> np.ndarray:
     """Covariance (tangent space: per sensor dp, dv, dtheta, dbw; then dba) of window instant j
     from a prior on (x_j, ba) and the factors at j, with the hard constraints at j."""
-    lin = StepLinearization(problem, x, p, [j])
+    lin = StepLinearization(problem, x, p, [j], heading_transport=heading_transport)
     return lin.covariance(j, _prior_at(lin, j, prior))
 
 
@@ -244,6 +270,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     cov_p = np.full((K1, 3, 3), np.nan)
     cov_h = np.full(K1, np.nan)
     markov = spec1.gnss_error == "markov"
+    ht = cfg.filter_heading_transport
     cov_fix = np.full((K1, 3, 3), np.nan)  # markov: pelvis + GNSS error state (the gate's)
     if markov:
         gm = gnss_error_params(cfg.sigmas, T)
@@ -368,7 +395,8 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         jl = n - 1
         want = ([0] if slide else []) + (([jl - 1] if k > 0 else []) + [jl] if covariance else [])
         clock.mark("bookkeeping")
-        lin = StepLinearization(prob, x, p, want, first_window=not use_arrival) if want else None
+        lin = (StepLinearization(prob, x, p, want, first_window=not use_arrival, heading_transport=ht)
+               if want else None)
         clock.mark("linearisation")
         # the next window slides: marginalise this window's first state
         if slide:
@@ -378,7 +406,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             # a one-step recursion on the filter's own estimates: the prior on x_k from
             # everything before k, then the factors at k (module docstring)
             if k == 1:
-                cov0 = covariance_at(prob, x, p, 0, None)
+                cov0 = covariance_at(prob, x, p, 0, None, ht)
                 cov_p[0], cov_h[0] = pelvis_covariance(cov0, sensors, st[cov_sensor]["q"][0], pre.mounts[cov_sensor], cov_sensor)
             if k > 0:
                 run_prior = lin.eliminate(jl - 1, _prior_at(lin, jl - 1, run_prior))
