@@ -152,9 +152,10 @@ class Robust:
     detrend_s: float = 10.0
     max_reject_share: float = 0.2
     #: the smoother's GNSS loss graduated like the zero-velocity one: a least-squares pass first,
-    #: the loss from its solution (off by default; docs/solver.md: the biking session's long
-    #: Newton steps along the track's weakly held global modes)
-    gnss_graduated: bool = False
+    #: the loss from its solution (docs/solver.md: the biking sessions' long Newton steps along
+    #: the track's weakly held global modes; seeds 0-9: biking 492 -> 213 iterations in all, the
+    #: worst 166 -> 46, walking unchanged, the same optima)
+    gnss_graduated: bool = True
 
     def __post_init__(self) -> None:
         _choice("robust.loss", self.loss, LOSSES)
