@@ -344,8 +344,13 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     problem.set_lever_arm(l_S)
     priors, p_root0 = initial_priors(pre, spec, cfg, l_S)
     measured = session.subject.segment_lengths_m or None
-    p = problem.parameters(pre, cfg, dims, init_prior=priors, measured_lengths=measured, arrival=arrival,
-                           departure=departure)
+
+    def parameters(problem, gnss_rejected=None):
+        """The parameter vector of ``problem`` for this session (every pass's problem)."""
+        return problem.parameters(pre, cfg, dims, init_prior=priors, gnss_rejected=gnss_rejected,
+                                  measured_lengths=measured, arrival=arrival, departure=departure)
+
+    p = parameters(problem)
     use_gnss = spec.terms.gnss_position and has_gnss
     x0 = initial_guess(pre, spec, problem.layout, dims, p_root0, l_S, use_gnss)
     if spec.calibrated:
@@ -420,8 +425,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         problem, rep = prepare_problem(spec, codegen)
         cg_report.update(rep)
         problem.set_lever_arm(l_S)
-        p = problem.parameters(pre, cfg, dims, init_prior=priors, measured_lengths=measured, arrival=arrival,
-                               departure=departure)
+        p = parameters(problem)
         cb.finish()
         solver, cb = new_solver(problem)
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
@@ -439,8 +443,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     if len(rej_k):
         pre.log.append(f"GNSS: {len(rej_k)} epoch(s) beyond the chi-square gate (p = {cfg.robust.gate_prob}) at the "
                        f"{cfg.robust.loss}-loss solution and against their neighbours: rejected, solved again without them")
-        p = problem.parameters(pre, cfg, dims, init_prior=priors, gnss_rejected=set(rej_k.tolist()), measured_lengths=measured,
-                               arrival=arrival, departure=departure)
+        p = parameters(problem, gnss_rejected=set(rej_k.tolist()))
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     cb.finish()
     stats = _combine_passes(passes, build_s, t_start)
