@@ -26,7 +26,7 @@ from gnssmocap import api
 from gnssmocap.estimator import elimination as E
 from gnssmocap.estimator import filter as F
 from gnssmocap.estimator import solve as SV
-from gnssmocap.models.rotations import heading_of, quat_to_matrix
+from gnssmocap.models.rotations import heading_of, quat_to_matrix, wrap_angle
 
 
 def main() -> int:
@@ -73,7 +73,7 @@ def main() -> int:
     idx = np.clip(np.searchsorted(tr.t_s, est.t_s - 1e-9), 0, len(tr.t_s) - 1)
     d = (est.segments["pelvis"].p_L - tr.segments["pelvis"].p_L[idx])[:, :2]
     h = heading_of(quat_to_matrix(est.segments["pelvis"].q_L)) - heading_of(quat_to_matrix(tr.segments["pelvis"].q_L[idx]))
-    h = np.degrees((h + np.pi) % (2 * np.pi) - np.pi)
+    h = np.degrees(wrap_angle(h))
     sig = np.degrees(np.sqrt(est.covariance["pelvis_heading_var_rad2"]))
     K, sol, arr = len(est.t_s), rec["solve"], rec["arrival_heading_info"]
     off = K - len(sol)  # the first reported instant comes from the first window's solve
