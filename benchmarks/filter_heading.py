@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from gnssmocap import api
-from gnssmocap.models.rotations import heading_of, quat_to_matrix, wrap_angle
+from gnssmocap.estimator.metrics import pelvis_error_series
 from gnssmocap.sim import SimConfig, simulate
 
 TIMES_S = (1, 10, 19, 20, 21, 22, 23, 25, 27, 30, 35, 40, 50, 60, 70, 79)
@@ -44,10 +44,8 @@ def main() -> int:
     est = api.estimate(s, cfg)
     wall = time.perf_counter() - t0
     tr = s.truth
-    idx = np.clip(np.searchsorted(tr.t_s, est.t_s - 1e-9), 0, len(tr.t_s) - 1)
-    d = (est.segments["pelvis"].p_L - tr.segments["pelvis"].p_L[idx])[:, :2]
-    h = heading_of(quat_to_matrix(est.segments["pelvis"].q_L)) - heading_of(quat_to_matrix(tr.segments["pelvis"].q_L[idx]))
-    h = np.degrees(wrap_angle(h))
+    e, h = pelvis_error_series(est.t_s, est.segments["pelvis"].p_L, est.segments["pelvis"].q_L, tr)
+    d, h = e[:, :2], np.degrees(h)
     sig = np.degrees(np.sqrt(est.covariance["pelvis_heading_var_rad2"]))
     rows = []
     for t in TIMES_S:

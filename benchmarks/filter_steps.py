@@ -26,7 +26,7 @@ from gnssmocap import api
 from gnssmocap.estimator import elimination as E
 from gnssmocap.estimator import filter as F
 from gnssmocap.estimator import solve as SV
-from gnssmocap.models.rotations import heading_of, quat_to_matrix, wrap_angle
+from gnssmocap.estimator.metrics import pelvis_error_series
 
 
 def main() -> int:
@@ -70,10 +70,8 @@ def main() -> int:
     finally:
         SV.run, F._innovation_chi2, E.StepLinearization.eliminate = run0, chi0, elim0
     tr = s.truth
-    idx = np.clip(np.searchsorted(tr.t_s, est.t_s - 1e-9), 0, len(tr.t_s) - 1)
-    d = (est.segments["pelvis"].p_L - tr.segments["pelvis"].p_L[idx])[:, :2]
-    h = heading_of(quat_to_matrix(est.segments["pelvis"].q_L)) - heading_of(quat_to_matrix(tr.segments["pelvis"].q_L[idx]))
-    h = np.degrees(wrap_angle(h))
+    e, h = pelvis_error_series(est.t_s, est.segments["pelvis"].p_L, est.segments["pelvis"].q_L, tr)
+    d, h = e[:, :2], np.degrees(h)
     sig = np.degrees(np.sqrt(est.covariance["pelvis_heading_var_rad2"]))
     K, sol, arr = len(est.t_s), rec["solve"], rec["arrival_heading_info"]
     off = K - len(sol)  # the first reported instant comes from the first window's solve

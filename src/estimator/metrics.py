@@ -100,6 +100,18 @@ def _nearest(t_q, t):
     return np.where(np.abs(t[i - 1] - t_q) <= np.abs(t[i] - t_q), i - 1, i)
 
 
+def pelvis_error_series(t_s, p_L, q_LB, truth) -> tuple[np.ndarray, np.ndarray]:
+    """Per-instant pelvis errors against a session's truth, both in the truth's frame L:
+    the position error (K,3) (m; the truth interpolated at ``t_s``) and the heading error (K,)
+    (rad, wrapped to (-pi, pi]; the truth's nearest sample). ``pelvis_rmse_*`` and
+    ``heading_rmse_deg`` are the RMS of these (docs/metrics.md)."""
+    t_s = np.asarray(t_s, dtype=float)
+    p_true = interp_rows(t_s, truth.t_s, truth.segments["pelvis"].p_L)
+    idx = _nearest(t_s, truth.t_s)
+    h = heading_of(quat_to_matrix(q_LB)) - heading_of(quat_to_matrix(truth.segments["pelvis"].q_L[idx]))
+    return np.asarray(p_L, dtype=float) - p_true, wrap_angle(h)
+
+
 def raw_gnss_rmse_h(session) -> float | None:
     """Raw GNSS fixes vs the true antenna position at the epochs (horizontal RMSE, m)."""
     tr, g = session.truth, session.gnss
@@ -163,7 +175,7 @@ def compute_metrics(result, session=None) -> dict:
     if "pelvis" in segs and "pelvis" in tr.segments:
         p_est = convert_frame(segs["pelvis"]["p_L"], result.reference, ref_truth)
         p_true = interp_rows(t, tr.t_s, tr.segments["pelvis"].p_L)
-        e = p_est - p_true
+        e, dh = pelvis_error_series(t, p_est, segs["pelvis"]["q_LB"], tr)
         eh = np.linalg.norm(e[:, :2], axis=1)
         out["pelvis_rmse_h_m"] = _rmse(eh)
         out["pelvis_rmse_v_m"] = _rmse(e[:, 2])
@@ -174,10 +186,7 @@ def compute_metrics(result, session=None) -> dict:
             out["drift_pct"] = 100.0 * float(eh[-1]) / dist
             disp = (p_est[-1] - p_est[0]) - (p_true[-1] - p_true[0])
             out["displacement_drift_pct"] = 100.0 * float(np.linalg.norm(disp[:2])) / dist
-        idx = _nearest(t, tr.t_s)
-        h_est = heading_of(quat_to_matrix(segs["pelvis"]["q_LB"]))
-        h_true = heading_of(quat_to_matrix(tr.segments["pelvis"].q_L[idx]))
-        out["heading_rmse_deg"] = math.degrees(_rmse(wrap_angle(h_est - h_true)))
+        out["heading_rmse_deg"] = math.degrees(_rmse(dh))
     idx = _nearest(t, tr.t_s)
     knee, hip = [], []
     for side in ("l", "r"):
