@@ -81,6 +81,11 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     "both (the default before them)": ["foot_bias_up_from_run=false", "stance.swing_restores_peeled=false"],
     "none of the foot terms": ['terms.stance_height="off"', 'terms.stance_tilt="off"', 'terms.contact_point="sensor"',
                                "sigmas.zero_velocity_turn_m=1e-9"],
+    # zero velocity at every stance sample through the increments (docs/foot-terms.md), and
+    # the same without the stance-height prior
+    "stance samples on": ['terms.stance_samples="penalty"'],
+    "stance samples on, uncovered intervals only": ['terms.stance_samples="penalty"', 'terms.stance_samples_where="uncovered"'],
+    "stance samples on, stance-height prior off": ['terms.stance_samples="penalty"', 'terms.stance_height="off"'],
 }
 
 
@@ -127,7 +132,7 @@ def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON) -> dict | str:
     return {key: by_path[p] for key, p in paths.items()}
 
 
-def xio(data: Path) -> list[dict]:
+def xio(data: Path, models: tuple[str, ...] | None = None) -> list[dict]:
     rows = []
     recordings = {}
     for name in ("short_walk", "long_walk"):
@@ -148,7 +153,7 @@ def xio(data: Path) -> list[dict]:
     for name, (st, variants) in recordings.items():
         runs = [(label, stream, "default", []) for label, stream in variants.items()]
         first = next(iter(variants))
-        runs += [(first, st, m, ov) for m, ov in FOOT_VARIANTS.items() if m != "default"]
+        runs += [(first, st, m, ov) for m, ov in FOOT_VARIANTS.items() if m != "default" and (models is None or m in models)]
         for label, stream, model, ov in runs:
             r = {"recording": name, "clock": label, "model": model, **xio_drift(stream, overrides=ov)}
             r.update({f"ref_{k}_m": v for k, v in XIO_REFERENCE_M[name].items()})
@@ -199,6 +204,10 @@ def ipol(data: Path, models: tuple[str, ...] = ("default", "none of the foot ter
                 "samples": stance_agreement(s.t_s, detect_stance_samples(s, cfg.stance), trial.swings_s[foot], trial.trial_s).to_dict(),
                 "instants": stance_agreement(est.t_s, est.stance[foot], trial.swings_s[foot], trial.trial_s).to_dict(),
             }
+            if cfg.terms.stance_samples != "off":  # the flags of the zero velocity at every stance sample
+                row[foot]["term_samples"] = stance_agreement(
+                    s.t_s, detect_stance_samples(s, cfg.stance, cfg.stance.sample_min_stance_s), trial.swings_s[foot],
+                    trial.trial_s).to_dict()
         row["legs"] = leg_distances(est, trial)
         rows.append(row)
         L = row["legs"]["pelvis"]
@@ -264,15 +273,18 @@ def markdown(res: dict) -> str:
         L += ["## Xsens trials (Voisard et al. 2023): pelvis + feet, smoother, no GNSS", "",
               "Stances with a zero-velocity flag / flags inside an annotated swing, per foot, at the IMU samples "
               "(detector) and at the 10 Hz instants (estimator); walked distance of each leg (horizontal displacement).", "",
-              "| trial | model | foot | stances with ZUPT (samples) | flags in swing (samples) | stances with ZUPT (instants) | flags in swing (instants) |",
-              "|---|---|---|---|---|---|---|"]
+              "| trial | model | foot | stances with ZUPT (samples) | flags in swing (samples) | stances with ZUPT (instants) | flags in swing (instants) | stance-sample term: stances / flags in swing |",
+              "|---|---|---|---|---|---|---|---|"]
         for r in res["ipol"]:
             for f in ("foot_l", "foot_r"):
                 a, b = r[f]["samples"], r[f]["instants"]
                 L.append(f"| {r['trial']} | {r.get('model', 'default')} | {f} | {a['stances_with_zupt']}/{a['stances']} ({_pct(a['share_stances_with_zupt'])}) | "
                          f"{a['flagged_in_swing']}/{a['flagged']} ({_pct(a['share_flagged_in_swing'])}) | "
                          f"{b['stances_with_zupt']}/{b['stances']} ({_pct(b['share_stances_with_zupt'])}) | "
-                         f"{b['flagged_in_swing']}/{b['flagged']} ({_pct(b['share_flagged_in_swing'])}) |")
+                         f"{b['flagged_in_swing']}/{b['flagged']} ({_pct(b['share_flagged_in_swing'])}) | "
+                         + (f"{c['stances_with_zupt']}/{c['stances']} ({_pct(c['share_stances_with_zupt'])}) / "
+                            f"{c['flagged_in_swing']}/{c['flagged']} ({_pct(c['share_flagged_in_swing'])}) |"
+                            if (c := r[f].get("term_samples")) else "- |"))
         L += ["", "| trial | model | height (m) | pelvis out / back (m) | foot_l out / back (m) | foot_r out / back (m) | pelvis start-to-end (m) | converged | wall (s) |",
               "|---|---|---|---|---|---|---|---|---|"]
         for r in res["ipol"]:
@@ -299,12 +311,20 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out")
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--skip-bike", action="store_true")
+    ap.add_argument("--models", default=None,
+                    help="semicolon-separated FOOT_VARIANTS to run besides the default (x-io) and on the Xsens trials "
+                         "(default: all on x-io; default, the default before them and none of the foot terms on the trials)")
     args = ap.parse_args()
+    models = None if args.models is None else tuple(m.strip() for m in args.models.split(";") if m.strip())
+    unknown = [m for m in models or () if m not in FOOT_VARIANTS]
+    if unknown:
+        ap.error(f"--models: unknown {unknown}; known: {list(FOOT_VARIANTS)}")
     warnings.simplefilter("ignore")
     res: dict = {"stance_config": StanceConfig().__dict__}
     if args.data.is_dir():
-        res["xio"] = xio(args.data)
-        res["ipol"] = ipol(args.data, models=("default", "both (the default before them)", "none of the foot terms"))
+        res["xio"] = xio(args.data, models)
+        res["ipol"] = ipol(args.data, models=("default", "both (the default before them)", "none of the foot terms")
+                           if models is None else ("default",) + tuple(m for m in models if m != "default"))
     else:
         print(f"no real data at {args.data}: skipped")
     if not args.skip_bike:

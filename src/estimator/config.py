@@ -48,6 +48,15 @@ class Terms:
     contact_point: where the zero velocity of a foot in stance holds: ``rolling`` (default:
         the contact point of a foot rolling heel -> flat -> toe, ``residuals.contact_point_S``)
         or ``sensor`` (the sensor point, the thesis).
+    stance_samples: zero velocity at every stance *sample* between two instants, through the
+        velocity increments (``residuals.stance_samples_residual``): ``penalty`` (sigma
+        ``sigmas.stance_samples_sigma``), ``constraint`` (hard, where the interval has stance
+        samples) or ``off`` (default). The per-sample flags keep runs down to
+        ``stance.sample_min_stance_s``, so a stance that passes the detector for fewer samples
+        than the instants' ``stance.min_stance_s`` still counts.
+    stance_samples_where: the intervals it holds on: ``all`` with a stance sample inside, or
+        ``uncovered``: only those whose two ends are not both stance instants (where the
+        instants' zero velocity says nothing of the samples in between).
     """
 
     gnss_position: bool = True
@@ -65,8 +74,12 @@ class Terms:
     stance_tilt: str = "penalty"
     stance_height: str = "geman"
     contact_point: str = "rolling"
+    stance_samples: str = "off"
+    stance_samples_where: str = "all"
 
     def __post_init__(self) -> None:
+        _choice("terms.stance_samples", self.stance_samples, JOINT_MODES)
+        _choice("terms.stance_samples_where", self.stance_samples_where, ("all", "uncovered"))
         _choice("terms.stance_tilt", self.stance_tilt, ON_OFF)
         _choice("terms.stance_height", self.stance_height, ("geman", "cauchy", "huber", "off"))
         _choice("terms.contact_point", self.contact_point, ("sensor", "rolling"))

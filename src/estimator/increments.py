@@ -229,23 +229,7 @@ def _check_stream(stream: ImuStream) -> None:
             raise InputError(f"non-finite value at sample {np.flatnonzero(~np.isfinite(a).all(1))[0]}", field=f"{where}/{name}")
 
 
-def compute_increments(
-    stream: ImuStream,
-    t_proc: np.ndarray,
-    bw_lin: np.ndarray | None = None,
-    ba_lin: np.ndarray | None = None,
-    t_offset_s: float = 0.0,
-    interpolation: str = "cubic",
-) -> Increments:
-    """Preintegrate one IMU stream over the processing intervals [t_k, t_{k+1}] (eq. 2.2).
-
-    stream: the sensor's samples; ``stream.t_s + t_offset_s`` are their session-clock times.
-    t_proc: (K+1,) strictly increasing processing instants (session clock, s), inside the
-    samples' time span. bw_lin (rad/s), ba_lin (m/s^2): bias linearisation points (default 0),
-    subtracted from the samples before integration. interpolation: ``"cubic"`` (default) or
-    ``"linear"`` (the thesis' assumption) signal model between samples (``interpolate_samples``).
-    Returns ``Increments`` (see the module docstring for the equations and the scheme).
-    """
+def _check_grid(stream: ImuStream, t_proc: np.ndarray, t_offset_s: float, interpolation: str) -> tuple[np.ndarray, np.ndarray]:
     if interpolation not in ("cubic", "linear"):
         raise InputError(f"interpolation must be 'cubic' or 'linear', got {interpolation!r}", field="interpolation")
     _check_stream(stream)
@@ -259,11 +243,17 @@ def compute_increments(
             f"[{t[0]:.6f}, {t[-1]:.6f}] s",
             field=f"/imu/{stream.name}/t_s",
         )
-    bw = np.zeros(3) if bw_lin is None else np.asarray(bw_lin, float).reshape(3)
-    ba = np.zeros(3) if ba_lin is None else np.asarray(ba_lin, float).reshape(3)
-    gyr = np.asarray(stream.gyr_S, float)
-    acc = np.asarray(stream.acc_S, float)
+    return t, tk
 
+
+def _preintegrate(t, tk, gyr, acc, bw, ba, interpolation, sample_mask=None):
+    """The scheme of the module docstring over every interval [t_k, t_k+1] at once.
+
+    Returns the final state (dq, dv, dp, J_R, J_v_bw, J_v_ba, J_p_bw, J_p_ba) and, with
+    ``sample_mask`` (N,) bool over the samples, the sums over the masked samples strictly
+    inside each interval of (count, tau, dv(tau), J_v_bw(tau), J_v_ba(tau), |omega - bw|,
+    dR(tau), dR(tau) [omega - bw]x), and dq at the middle one: the velocity increment from t_k to each such sample and
+    what turns a lever arm's rate into L (``StanceSampleMeans``)."""
     K = len(tk) - 1
     t0k, t1k = tk[:-1], tk[1:]
     # Samples strictly inside each interval are the inner breakpoints.
@@ -296,11 +286,57 @@ def compute_increments(
         np.zeros((K, 3, 3)),
         np.zeros((K, 3, 3)),
     )
+    sums = None
+    if sample_mask is not None:
+        sel = inner & np.asarray(sample_mask, bool)[idx]  # (K, n_max): masked inner samples
+        sums = [np.zeros(K), np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3)), np.zeros((K, 3, 3)), np.zeros(K),
+                np.zeros((K, 3, 3)), np.zeros((K, 3, 3)), np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (K, 1))]
+        half = (sel.sum(axis=1) + 1) // 2  # the middle stance sample of each interval
     for j in range(n_max + 1):
         # dp is integrated as p' = v from p(0) = 0, which is the (T - tau)-weighted integral of
         # the docstring; zero-length (padding) steps leave the state unchanged.
         h = B[:, j + 1] - B[:, j]
         state = _rk4_step(state, h, W[:, j], Wm[:, j], W[:, j + 1], F[:, j], Fm[:, j], F[:, j + 1])
+        if sums is not None and j < n_max:  # the state is now at the inner sample j
+            w = sel[:, j].astype(float)
+            sums[0] += w
+            sums[1] += w * (B[:, j + 1] - t0k)
+            sums[2] += w[:, None] * state[1]
+            sums[3] += w[:, None, None] * state[4]
+            sums[4] += w[:, None, None] * state[5]
+            sums[5] += w * np.linalg.norm(W[:, j + 1], axis=1)
+            dR = _quat_to_matrix(state[0])
+            sums[6] += w[:, None, None] * dR
+            sums[7] += w[:, None, None] * (dR @ skew(W[:, j + 1]))
+            mid = sel[:, j] & (sums[0] == half)
+            sums[8][mid] = state[0][mid]
+    return state, sums
+
+
+def compute_increments(
+    stream: ImuStream,
+    t_proc: np.ndarray,
+    bw_lin: np.ndarray | None = None,
+    ba_lin: np.ndarray | None = None,
+    t_offset_s: float = 0.0,
+    interpolation: str = "cubic",
+) -> Increments:
+    """Preintegrate one IMU stream over the processing intervals [t_k, t_{k+1}] (eq. 2.2).
+
+    stream: the sensor's samples; ``stream.t_s + t_offset_s`` are their session-clock times.
+    t_proc: (K+1,) strictly increasing processing instants (session clock, s), inside the
+    samples' time span. bw_lin (rad/s), ba_lin (m/s^2): bias linearisation points (default 0),
+    subtracted from the samples before integration. interpolation: ``"cubic"`` (default) or
+    ``"linear"`` (the thesis' assumption) signal model between samples (``interpolate_samples``).
+    Returns ``Increments`` (see the module docstring for the equations and the scheme).
+    """
+    t, tk = _check_grid(stream, t_proc, t_offset_s, interpolation)
+    bw = np.zeros(3) if bw_lin is None else np.asarray(bw_lin, float).reshape(3)
+    ba = np.zeros(3) if ba_lin is None else np.asarray(ba_lin, float).reshape(3)
+    gyr = np.asarray(stream.gyr_S, float)
+    acc = np.asarray(stream.acc_S, float)
+    t0k, t1k = tk[:-1], tk[1:]
+    state, _ = _preintegrate(t, tk, gyr, acc, bw, ba, interpolation)
     dq, dv, dp, JR, Jvw, Jva, Jpw, Jpa = state
     dq = dq * np.where(dq[:, :1] < 0, -1.0, 1.0)
 
@@ -324,6 +360,64 @@ def compute_increments(
         n_samples=n_samples.astype(int),
         dt_s=dt,
     )
+
+
+@dataclass
+class StanceSampleMeans:
+    """The velocity increments from each instant t_k to the stance samples inside (t_k, t_k+1),
+    averaged over those samples (the summary of the every-stance-sample zero velocity,
+    ``residuals.stance_samples_residual``).
+
+    n: (K,) number of stance samples strictly inside interval k (0: the term is off there);
+    tau_s: (K,) their mean time after t_k (s); dv: (K, 3) the mean of dv(t_k -> t_i) (m/s, in S
+    at t_k, samples minus ``bw_lin``/``ba_lin`` of the instants' ``Increments``); J_v_bw,
+    J_v_ba: (K, 3, 3) the means of its bias Jacobians (the same right-perturbation ODEs as
+    ``Increments``); omega_radps: (K,) the mean |omega - bw_lin| over the samples (rad/s);
+    dR: (K, 3, 3) the mean rotation S_i -> S_k; dR_omega: (K, 3, 3) the mean of
+    dR_i [omega_i - bw_lin]x (rad/s): a point fixed at r (S) relative to the sensor moves
+    relative to it at R_k dR_omega r on average (the contact point's lever, rad/s); dq_mid:
+    (K, 4) the rotation S_k -> S_i at the middle stance sample (where the rolling law places
+    the interval's pivot; identity without stance samples).
+    Means of quantities linear in the states, so the mean residual is exact: the mean over the
+    samples of v_k + R_k dv_i + g_L tau_i is v_k + R_k mean(dv_i) + g_L mean(tau_i).
+    """
+
+    n: np.ndarray
+    tau_s: np.ndarray
+    dv: np.ndarray
+    J_v_bw: np.ndarray
+    J_v_ba: np.ndarray
+    omega_radps: np.ndarray
+    dR: np.ndarray
+    dR_omega: np.ndarray
+    dq_mid: np.ndarray
+
+
+def stance_sample_means(
+    stream: ImuStream,
+    t_proc: np.ndarray,
+    sample_flags: np.ndarray,
+    bw_lin: np.ndarray | None = None,
+    ba_lin: np.ndarray | None = None,
+    t_offset_s: float = 0.0,
+    interpolation: str = "cubic",
+) -> StanceSampleMeans:
+    """``StanceSampleMeans`` of one stream: the increments' integration (same scheme, same
+    linearisation points) read at every sample flagged in ``sample_flags`` (N,) bool."""
+    t, tk = _check_grid(stream, t_proc, t_offset_s, interpolation)
+    flags = np.asarray(sample_flags, bool)
+    if flags.shape != t.shape:
+        raise InputError(f"stance flags of shape {flags.shape} for {len(t)} samples", field=f"/imu/{stream.name}/t_s")
+    bw = np.zeros(3) if bw_lin is None else np.asarray(bw_lin, float).reshape(3)
+    ba = np.zeros(3) if ba_lin is None else np.asarray(ba_lin, float).reshape(3)
+    _, sums = _preintegrate(t, tk, np.asarray(stream.gyr_S, float), np.asarray(stream.acc_S, float), bw, ba,
+                            interpolation, flags)
+    n, tau, dv, Jvw, Jva, w, dR, dRw, dq_mid = sums
+    d = np.maximum(n, 1.0)
+    d3 = d[:, None, None]
+    return StanceSampleMeans(n=n.astype(int), tau_s=tau / d, dv=dv / d[:, None], J_v_bw=Jvw / d3,
+                             J_v_ba=Jva / d3, omega_radps=w / d, dR=dR / d3, dR_omega=dRw / d3,
+                             dq_mid=dq_mid * np.where(dq_mid[:, :1] < 0, -1.0, 1.0))
 
 
 def suit_time_span(session: Session, sensors: tuple[str, ...] | None = None) -> tuple[float, float]:

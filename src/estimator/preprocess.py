@@ -48,11 +48,13 @@ from gnssmocap.estimator.gnss_prep import GnssAtInstants, PreprocessWarning, cho
 from gnssmocap.estimator.increments import (
     Increments,
     interpolate_samples,
+    StanceSampleMeans,
     compute_increments,
+    stance_sample_means,
     stream_offset_s,
     suit_time_span,
 )
-from gnssmocap.estimator.stance import StanceConfig, detect_stance, samples_to_instants, true_runs
+from gnssmocap.estimator.stance import StanceConfig, detect_stance, detect_stance_samples, samples_to_instants, true_runs
 from gnssmocap.io.session import Reference, SensorMount, Session
 from gnssmocap.models.body import FEET, BodyDimensions
 from gnssmocap.models.rotations import quat_conj, quat_mul, quat_normalize
@@ -226,6 +228,9 @@ class Preprocessed:
     antenna_lever_arm_B_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     imu_gaps: dict = field(default_factory=dict)  # {sensor: (n, 2) [start, end] s of interpolated gaps}
     stance_source: dict[str, str] = field(default_factory=dict)
+    #: {foot sensor: StanceSampleMeans}: the velocity increments from each instant to the stance
+    #: samples of its interval (per-sample flags: ``stance.sample_min_stance_s``)
+    stance_samples: dict[str, StanceSampleMeans] = field(default_factory=dict)
     mounts_source: str = "given"
     config: PreprocessConfig | None = None
 
@@ -465,17 +470,25 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
     # 8. stance
     stance: dict[str, np.ndarray] = {}
     stance_source: dict[str, str] = {}
+    sample_flags: dict[str, np.ndarray] = {}
+    stance_samples: dict[str, StanceSampleMeans] = {}
     contacts = session.contacts if cfg.use_given_contacts else None
     for n, s in streams.items():
         if s.segment not in FEET:
             continue
         key = s.segment if contacts is not None and s.segment in contacts.in_contact else n
+        t_n = np.asarray(s.t_s, float) + offsets[n]
         if contacts is not None and key in contacts.in_contact:
-            stance[n] = samples_to_instants(contacts.t_s, np.asarray(contacts.in_contact[key], bool), t_s)
+            given_flags = np.asarray(contacts.in_contact[key], bool)
+            stance[n] = samples_to_instants(contacts.t_s, given_flags, t_s)
             stance_source[n] = "given"
+            # each IMU sample takes the given flag of the last contact sample at or before it
+            j = np.clip(np.searchsorted(np.asarray(contacts.t_s, float), t_n + 1e-9, side="right") - 1, 0, len(given_flags) - 1)
+            sample_flags[n] = given_flags[j]
         else:
             stance[n] = detect_stance(s, t_s, cfg.stance, offsets[n])
             stance_source[n] = "detected"
+            sample_flags[n] = detect_stance_samples(s, cfg.stance, cfg.stance.sample_min_stance_s)
         _note(log, f"stance {n}: {stance_source[n]}, {int(stance[n].sum())} of {len(t_s)} instants")
     if gnss is not None and stance:
         reach = cfg.contact_reach_legs * BodyDimensions.from_height(
@@ -485,6 +498,13 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
             for a, b, v in dropped:
                 _note(log, f"stance {n}: [{a:.2f}, {b:.2f}] s switched off: GNSS says the body moved at {v:.2f} m/s, "
                            f"{v * (b - a):.2f} m in it (a resting foot allows {reach:.2f} m)")
+                t_n = np.asarray(streams[n].t_s, float) + offsets[n]
+                sample_flags[n] = sample_flags[n] & ~((t_n > a - T_s) & (t_n < b + T_s))
+    # the velocity increments to every stance sample (``terms.stance_samples``)
+    for n in stance:
+        inc = increments[n]
+        stance_samples[n] = stance_sample_means(streams[n], t_s, sample_flags[n], inc.bw_lin, inc.ba_lin, offsets[n],
+                                                cfg.interpolation)
 
     # 9. magnetometer at instants
     mag = {
@@ -511,6 +531,7 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
         antenna_segment=antenna_segment,
         antenna_lever_arm_B_m=lever,
         stance_source=stance_source,
+        stance_samples=stance_samples,
         mounts_source=mounts_source,
         config=cfg,
         imu_gaps=imu_gaps,

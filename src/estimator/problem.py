@@ -21,11 +21,12 @@ import numpy as np
 
 from gnssmocap.estimator.assembly import AssembledNLP, Stage
 from gnssmocap.estimator.config import EstimatorConfig
+from gnssmocap.estimator.increments import StanceSampleMeans
 from gnssmocap.estimator.layout import Layout, ParamLayout
 from gnssmocap.models import residuals as R
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.models.frames import GRAVITY_L
-from gnssmocap.models.sigmas import zero_velocity_sigma
+from gnssmocap.models.sigmas import stance_samples_sigma, zero_velocity_sigma
 from gnssmocap.estimator.spec import (  # noqa: F401 (re-exported: callers import them from here)
     JointSpec,
     ProblemSpec,
@@ -182,6 +183,16 @@ class Problem:
                             ("omega_meas", "q_BS", "r_B_S", "heel_B", "toe_B", "s0", "sig"), flag=True)
             z = np.vstack([np.hstack([L.idx(s, "v"), L.idx(s, "q"), L.idx(s, "bw")]) for s in sp.feet])
             self._add_robust("contacts", f, z, sp.contacts_loss)
+        if sp.feet and t.stance_samples != "off" and n > 1:
+            f = _wrap_model("stance_samples", "stance_samples", ("v_S", "q_LS", "bw", "ba"),
+                            ("dv", "Jv_bw", "Jv_ba", "bw_lin", "ba_lin", "tau", "g_L", "dR", "dR_omega", "dq_mid", "q_BS",
+                             "r_B_S", "heel_B", "toe_B", "s0", "use_contact", "sig"), flag=True)
+            z = np.vstack([np.hstack([L.idx(s, "v")[:-1], L.idx(s, "q")[:-1], L.idx(s, "bw")[:-1],
+                                      np.broadcast_to(L.idx(s, "ba"), (n - 1, 3))]) for s in sp.feet])
+            if t.stance_samples == "constraint":  # flag 0 (no stance sample): the row is 0 = 0
+                self._add("stance_samples", "stance_samples", "constraint", f, z, f.size1_in(1), lbg=np.zeros(3), ubg=np.zeros(3))
+            else:
+                self._add("stance_samples", "stance_samples", "cost", f, z, f.size1_in(1))
         if sp.feet and t.stance_tilt == "penalty" and n > 1:
             f = _wrap_model("stance_tilt", "stance_tilt", ("q_LS", "ba"), ("f_S", "b1_S", "b2_S", "sig"), flag=True)
             z = np.vstack([np.hstack([L.idx(s, "q")[:-1], np.broadcast_to(L.idx(s, "ba"), (n - 1, 3))]) for s in sp.feet])
@@ -427,6 +438,34 @@ class Problem:
                     cols.append(np.full(n, cfg.robust.scale))
                 rows.append(np.column_stack(cols))
             P.set("contacts", np.vstack(rows))
+        if "stance_samples" in P.names():
+            soles = dims.sole_points()
+            rows = []
+            kk = ks[:-1]
+            for s in sp.feet:
+                inc = pre.increments[s]
+                ssm = pre.stance_samples.get(s)
+                m = len(kk)
+                if ssm is None:  # no per-sample flags (a hand-made Preprocessed): the term is off
+                    K = inc.K
+                    ssm = StanceSampleMeans(np.zeros(K, int), np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3)),
+                                            np.zeros((K, 3, 3)), np.zeros(K), np.zeros((K, 3, 3)), np.zeros((K, 3, 3)),
+                                            np.tile([1.0, 0.0, 0.0, 0.0], (K, 1)))
+                flag = ssm.n[kk] > 0
+                if sp.terms.stance_samples_where == "uncovered":
+                    st = pre.stance.get(s)
+                    if st is not None:
+                        flag &= ~(st[kk] & st[kk + 1])
+                cm = lambda a: np.transpose(a[kk], (0, 2, 1)).reshape(m, 9)  # noqa: E731 (column-major)
+                mt = mounts[s]
+                row = np.r_[mt.q_BS, mt.r_B_m, soles["heel"], soles["toe"], R.CONTACT_SWITCH_PITCH,
+                            1.0 if sp.terms.contact_point == "rolling" else 0.0]
+                rows.append(np.column_stack([
+                    ssm.dv[kk], cm(ssm.J_v_bw), cm(ssm.J_v_ba), np.broadcast_to(inc.bw_lin, (m, 3)),
+                    np.broadcast_to(inc.ba_lin, (m, 3)), ssm.tau_s[kk], np.broadcast_to(GRAVITY_L, (m, 3)),
+                    cm(ssm.dR), cm(ssm.dR_omega), ssm.dq_mid[kk], np.broadcast_to(row, (m, len(row))),
+                    stance_samples_sigma(sig, ssm.omega_radps[kk], ssm.tau_s[kk]), flag.astype(float)]))
+            P.set("stance_samples", np.vstack(rows))
         if "stance_tilt" in P.names():
             rows = []
             for s in sp.feet:

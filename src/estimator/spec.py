@@ -70,7 +70,10 @@ class ProblemSpec:
             "sensors": self.sensors,
             "segments": sorted(self.segments.items()),
             "n_inst": self.n_inst,
-            "terms": sorted(self.terms.__dict__.items()),
+            # the every-stance-sample term's fields only when it is on: keys (and compiled-code
+            # caches) of problems without it unchanged
+            "terms": sorted((k, v) for k, v in self.terms.__dict__.items()
+                            if self.terms.stance_samples != "off" or not k.startswith("stance_samples")),
             "chain": self.chain,
             "antenna": self.antenna_sensor,
             "feet": self.feet,

@@ -135,6 +135,11 @@ class StanceConfig:
     #: removed are put back when a swing (``swing_gyr_radps``) lies within ``swing_window_s``
     #: beyond them (a walking foot shifting its weight before its first step); False: as removed
     swing_restores_peeled: bool = True
+    #: the minimum run length (s) of the per-sample stance flags that the zero velocity at every
+    #: stance sample uses (``terms.stance_samples``; ``min_stance_s`` then applies to the
+    #: instants only). Default 0: a 1-5-sample pass of a fast walker's rolling stance counts
+    #: (the gait-context test still drops a run with no swing beside it).
+    sample_min_stance_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("consistency_acc_mps2",):
@@ -146,7 +151,7 @@ class StanceConfig:
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"must be a positive number, got {v!r}", field=f"stance.{name}")
         for name in ("min_stance_s", "erode_s", "consistency_window_s", "consistency_min_run_s", "swing_gyr_radps",
-                     "swing_window_s", "rolling_gyr_radps", "rolling_acc_mps2"):
+                     "swing_window_s", "rolling_gyr_radps", "rolling_acc_mps2", "sample_min_stance_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"must be a non-negative number, got {v!r}", field=f"stance.{name}")
@@ -378,11 +383,15 @@ def gait_context(t_s: np.ndarray, gyr_S: np.ndarray, still: np.ndarray, cfg: Sta
     return out
 
 
-def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None) -> np.ndarray:
+def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, min_stance_s: float | None = None) -> np.ndarray:
     """(N,) bool: the SHOE decision T_n < gamma at every sample of ``stream`` (g the sensor's
     reading at rest with ``gravity_from_rest``), runs shorter than ``min_stance_s`` dropped, long runs peeled by the
-    gravity-consistency test, short runs without a swing beside them dropped (gait context), then eroded."""
+    gravity-consistency test, short runs without a swing beside them dropped (gait context), then eroded.
+    ``min_stance_s`` given replaces the configuration's (the per-sample flags of the zero velocity
+    at every stance sample use ``cfg.sample_min_stance_s``)."""
     cfg = cfg or StanceConfig()
+    if min_stance_s is not None:
+        cfg = dataclasses.replace(cfg, min_stance_s=float(min_stance_s))
     t = np.asarray(stream.t_s, float)
     if len(t) < 3:
         raise InputError("stance detection needs at least 3 samples", field=f"/imu/{stream.name}/t_s")

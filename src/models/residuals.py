@@ -326,6 +326,35 @@ def contact_velocity_residual(v_S, q_LS, omega_meas, bw, q_BS, r_B_S, heel_B, to
     return (v_S + qrotate(q_LS, ca.cross(omega_meas - bw, r_c))) / sig
 
 
+def stance_samples_residual(v_S, q_LS, bw, ba, dv, Jv_bw, Jv_ba, bw_lin, ba_lin, tau, g_L, dR, dR_omega, dq_mid,
+                            q_BS, r_B_S, heel_B, toe_B, s0, use_contact, sig) -> Any:
+    """Zero velocity at every stance sample between two instants, through the increments (m/s, L).
+
+    At a stance sample t_i inside (t_k, t_k+1) the foot's contact point is still. The sensor's
+    velocity there follows from eq. 2.4b from t_k to t_i, with the velocity increment
+    dv_i = dv(t_k -> t_i) preintegrated in S at t_k (``increments``; its bias corrections as
+    the dynamics term's, ``dynamics_residual``):
+        v(t_i) = v_k + R(q_k) (dv_i + Jv_bw_i dbw + Jv_ba_i dba) + g_L (t_i - t_k),
+    and the contact point r_c (relative to the sensor, in S; ``contact_point_S``, the rolling
+    law at the middle stance sample's orientation q_k ⊗ dq_mid: a rocker turning at 3-6 rad/s
+    passes foot-flat within an interval, and the pivot at t_k would be mid-sole while the
+    foot already turns about its toe) is still when v(t_i) + R(q_k) dR_i ((omega_i - bw) × r_c) = 0 (the
+    ``contact_velocity`` form at t_i, dR_i the rotation S_i -> S_k). The interval's stance
+    samples are summarised by their mean (``increments.StanceSampleMeans``: ``dv``, ``Jv_bw``,
+    ``Jv_ba``, ``dR``, ``dR_omega`` = mean dR_i [omega_i - bw_lin]x, ``tau`` the mean
+    t_i - t_k, s); with one r_c per interval the residual is linear in those, so this is the mean of
+    the per-sample residuals, one 3-vector per interval whatever the number of samples:
+        r = (v_k + R(q_k) (dv_c + dR_omega r_c - dR ((bw - bw_lin) × r_c)) + g_L tau) / sig.
+    ``use_contact`` = 0 drops the lever (the sensor point, ``terms.contact_point = sensor``).
+    v_S in L (m/s); q = q_LS at t_k; biases in S (rad/s, m/s^2) at t_k; sig (m/s).
+    """
+    dbw = bw - bw_lin
+    dv_c = dv + ca.mtimes(Jv_bw, dbw) + ca.mtimes(Jv_ba, ba - ba_lin)
+    r_c = use_contact * contact_point_S(qmul(q_LS, dq_mid), q_BS, r_B_S, heel_B, toe_B, s0)
+    lever = ca.mtimes(dR_omega, r_c) - ca.mtimes(dR, ca.cross(dbw, r_c))
+    return (v_S + ca.mtimes(qrot(q_LS), dv_c + lever) + g_L * tau) / sig
+
+
 # --------------------------------------------------------------------------- builders
 
 
@@ -507,6 +536,18 @@ def build_contact_velocity(mx: bool = False) -> ca.Function:
     )
 
 
+def build_stance_samples(mx: bool = False) -> ca.Function:
+    """Function "stance_samples" (zero velocity at every stance sample) -> r[3]; see ``stance_samples_residual``."""
+    M = (3, 3)
+    return _function(
+        "stance_samples",
+        [("v_S", 3), ("q_LS", 4), ("bw", 3), ("ba", 3), ("dv", 3), ("Jv_bw", M), ("Jv_ba", M), ("bw_lin", 3),
+         ("ba_lin", 3), ("tau", 1), ("g_L", 3), ("dR", M), ("dR_omega", M), ("dq_mid", 4), ("q_BS", 4), ("r_B_S", 3),
+         ("heel_B", 3), ("toe_B", 3), ("s0", 1), ("use_contact", 1), ("sig", 1)],
+        ["r"], stance_samples_residual, mx,
+    )
+
+
 def build_gnss_position(mx: bool = False) -> ca.Function:
     """Function "gnss_position" (3.4, lever arm) -> r[3]; see ``gnss_position_residual``."""
     return _function(
@@ -594,6 +635,7 @@ BUILDERS: dict[str, Callable[..., ca.Function]] = {
     "stance_tilt": build_stance_tilt,
     "stance_height": build_stance_height,
     "contact_velocity": build_contact_velocity,
+    "stance_samples": build_stance_samples,
     "gnss_position": build_gnss_position,
     "gnss_velocity": build_gnss_velocity,
     "gnss_position_error": build_gnss_position_error,

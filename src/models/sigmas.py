@@ -283,3 +283,15 @@ def zero_velocity_sigma(sig: StepSigmas, omega_radps: np.ndarray) -> np.ndarray:
     the foot sensor's angular rate at the instants (rad/s, bias linearisation point removed)."""
     w = np.linalg.norm(np.atleast_2d(np.asarray(omega_radps, dtype=float)), axis=1)
     return np.hypot(sig.zero_velocity_mps, w * sig.zero_velocity_turn_m)
+
+
+def stance_samples_sigma(sig: StepSigmas, omega_radps: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
+    """Per-interval sigma (m/s) of the zero velocity at every stance sample: the zero-velocity
+    sigma of a foot turning at the samples' mean rate ``omega_radps`` (n,) (``zero_velocity_sigma``)
+    in quadrature with the velocity increment's own noise from t_k to the samples, the dynamics'
+    ``dyn_v_mps`` over a step T scaled as a random walk to the samples' mean time ``tau_s`` (n,):
+    ``dyn_v_mps sqrt(tau / T)`` (the increments' propagation, ``StepSigmas.T_s``)."""
+    w = np.asarray(omega_radps, dtype=float).reshape(-1)
+    tau = np.asarray(tau_s, dtype=float).reshape(-1)
+    zv = np.hypot(sig.zero_velocity_mps, w * sig.zero_velocity_turn_m)
+    return np.hypot(zv, sig.dyn_v_mps * np.sqrt(np.maximum(tau, 0.0) / sig.T_s))
