@@ -25,7 +25,7 @@ from gnssmocap.models.rotations import (
 )
 
 FUNCS = res.build_all()
-QUAT_INPUTS = {"q0", "q1", "dq", "q", "q_prior", "q_LS", "q_BS", "q_LB", "q_m", "q_n", "q_pelvis", "q_thigh"}
+QUAT_INPUTS = {"q0", "q1", "dq", "q", "q_prior", "q_LS", "q_BS", "q_LB", "q_m", "q_n", "q_pelvis", "q_thigh", "dq_mid"}
 ZERO_TOL = 1e-12
 
 
@@ -80,6 +80,9 @@ def random_inputs(f: ca.Function, rng) -> dict[str, np.ndarray]:
         kw["Jq_bw"] = 0.1 * kw["Jq_bw"]
     if f.name() in ("hip_angles", "hip_range_prior", "hip_range_g"):  # keep away from gimbal lock
         kw["q_thigh"] = quat_mul(kw["q_pelvis"], quat_exp(0.4 * rng.normal(size=3)))
+    if f.name() == "stance_samples":
+        kw["use_contact"] = np.array([rng.choice([0.0, 1.0])])
+        kw["s0"] = np.array([rng.uniform(0.03, 0.5)])
     if f.name() == "mag_heading":
         kw["m_S"] = 30.0 * rng.normal(size=3)
         kw["m_ref_L"] = np.array([0.0, 18.0, -45.0]) + rng.normal(size=3)
@@ -172,6 +175,13 @@ REFERENCES = {
     "stance_height": lambda h0, h1, sig: {"r": (h1 - h0) / sig},
     "contact_velocity": lambda v_S, q_LS, omega_meas, bw, q_BS, r_B_S, heel_B, toe_B, s0, sig: {
         "r": (v_S + Rm(q_LS) @ np.cross(omega_meas - bw, ref_contact_point(q_LS, q_BS, r_B_S, heel_B, toe_B, s0))) / sig
+    },
+    "stance_samples": lambda v_S, q_LS, bw, ba, dv, Jv_bw, Jv_ba, bw_lin, ba_lin, tau, g_L, dR, dR_omega, dq_mid,
+                             q_BS, r_B_S, heel_B, toe_B, s0, use_contact, sig: {
+        "r": (v_S + g_L * tau + Rm(q_LS) @ (
+            dv + Jv_bw @ (bw - bw_lin) + Jv_ba @ (ba - ba_lin)
+            + dR_omega @ (rc := use_contact * ref_contact_point(quat_mul(q_LS, dq_mid), q_BS, r_B_S, heel_B, toe_B, s0))
+            - dR @ np.cross(bw - bw_lin, rc))) / sig
     },
     "leg_length": lambda p_pelvis, q_pelvis, r_hip, p_foot, L: {
         "c": [(np.sum((p_pelvis + Rm(q_pelvis) @ r_hip - p_foot) ** 2) - L[0] ** 2) / L[0] ** 2]

@@ -68,6 +68,8 @@ class StepSigmas:
     gnss_hor_floor_m: float
     gnss_vert_floor_m: float
     gnss_speed_floor_mps: float
+    #: stance_samples sig of a still foot (``stance_samples_sigma``)
+    stance_samples_mps: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,12 @@ class Sigmas:
     #: zero_velocity_mps; a real foot rolling at 6-25 deg/s in stance (x-io walks) gets
     #: 0.02-0.05 m/s. Measured on the x-io walks and Xsens trials (docs/foot-terms.md).
     zero_velocity_turn_m: float = 0.1
+    #: zero velocity at every stance sample (m/s), a still foot's: the mean over an interval's
+    #: stance samples of the sensor's (contact point's) velocity, summarising 1-40 samples of the
+    #: same foot whose errors (roll, detector edges) are correlated, so the instants' 0.02 m/s; the
+    #: turning part (``zero_velocity_turn_m``) and the increment's own noise are added in
+    #: quadrature (``stance_samples_sigma``).
+    stance_samples_mps: float = 0.02
     #: tilt from gravity in stance (deg): the direction of the specific force averaged over a
     #: 0.1 s stance interval against gravity in the sensor frame. Accelerometer noise alone is
     #: 200 ug/sqrt(Hz) over 0.1 s = 0.006 m/s^2 (0.04 deg); what dominates is the foot's
@@ -259,6 +267,7 @@ class Sigmas:
             gnss_hor_floor_m=self.gnss_hor_floor_m,
             gnss_vert_floor_m=self.gnss_vert_floor_m,
             gnss_speed_floor_mps=self.gnss_speed_floor_mps,
+            stance_samples_mps=self.stance_samples_mps,
         )
 
     def floor_gnss(
@@ -286,12 +295,12 @@ def zero_velocity_sigma(sig: StepSigmas, omega_radps: np.ndarray) -> np.ndarray:
 
 
 def stance_samples_sigma(sig: StepSigmas, omega_radps: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
-    """Per-interval sigma (m/s) of the zero velocity at every stance sample: the zero-velocity
-    sigma of a foot turning at the samples' mean rate ``omega_radps`` (n,) (``zero_velocity_sigma``)
-    in quadrature with the velocity increment's own noise from t_k to the samples, the dynamics'
+    """Per-interval sigma (m/s) of the zero velocity at every stance sample: ``stance_samples_mps``
+    and the turning part of a foot turning at the samples' mean rate ``omega_radps`` (n,)
+    (``|omega| zero_velocity_turn_m``, as ``zero_velocity_sigma``) in quadrature with the velocity increment's own noise from t_k to the samples, the dynamics'
     ``dyn_v_mps`` over a step T scaled as a random walk to the samples' mean time ``tau_s`` (n,):
     ``dyn_v_mps sqrt(tau / T)`` (the increments' propagation, ``StepSigmas.T_s``)."""
     w = np.asarray(omega_radps, dtype=float).reshape(-1)
     tau = np.asarray(tau_s, dtype=float).reshape(-1)
-    zv = np.hypot(sig.zero_velocity_mps, w * sig.zero_velocity_turn_m)
+    zv = np.hypot(sig.stance_samples_mps, w * sig.zero_velocity_turn_m)
     return np.hypot(zv, sig.dyn_v_mps * np.sqrt(np.maximum(tau, 0.0) / sig.T_s))
