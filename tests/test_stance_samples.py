@@ -150,3 +150,29 @@ def test_smoother_with_the_term_converges_and_tracks_the_feet():
         err[mode] = max(float(np.sqrt(np.mean(np.sum((est.sensors[f].p_L - tr.sensors[f].p_L[idx]) ** 2, axis=1))))
                         for f in ("foot_l", "foot_r"))
     assert err["penalty"] < err["off"] + 0.01 and err["constraint"] < err["off"] + 0.01, err
+
+
+def test_a_window_takes_its_own_intervals_and_leaves_the_covered_ones_when_asked(flat_walk):
+    """The filter's and the windowed smoother's problems start at instant k0: the term's
+    parameters are those of intervals k0 .. k0+n-2; ``uncovered`` drops the intervals whose two
+    ends are stance instants."""
+    cfg = _cfg()
+    prob, _, p_full, pre = _truth(flat_walk, cfg)
+    seg = {n: s.segment for n, s in flat_walk.imus.items()}
+    n, k0 = 12, 57
+    win = Problem(make_spec(seg, "full", n, cfg, True, "pelvis"))
+    win.set_lever_arm(prob._lever_S)
+    dims = BodyDimensions.from_height(flat_walk.subject.height_m)
+    p_win = win.parameters(pre, cfg, dims, k0=k0)
+    K = len(pre.t_s) - 1
+    full = p_full[prob.params.block("stance_samples")]
+    part = p_win[win.params.block("stance_samples")]
+    for i, _ in enumerate(prob.spec.feet):
+        np.testing.assert_array_equal(part[i * (n - 1) : (i + 1) * (n - 1)], full[i * K + k0 : i * K + k0 + n - 1])
+    unc = Problem(make_spec(seg, "full", len(pre.t_s), cfg.with_terms(stance_samples_where="uncovered"), True, "pelvis"))
+    unc.set_lever_arm(prob._lever_S)
+    flag_u = unc.parameters(pre, cfg.with_terms(stance_samples_where="uncovered"), dims)[unc.params.block("stance_samples")][:, -1]
+    flag_a = full[:, -1]
+    both = np.concatenate([pre.stance[f][:-1] & pre.stance[f][1:] for f in prob.spec.feet])
+    assert flag_a[both].sum() > 20  # still feet: most stance samples lie between two stance instants
+    assert not flag_u[both].any() and np.array_equal(flag_u[~both], flag_a[~both])
