@@ -1,6 +1,7 @@
 """Figures on the real recordings and the stance detector while biking.
 
     python benchmarks/real.py [--out benchmarks/out] [--data ../shared/data/real/imu] [--skip-bike]
+                              [--models "NAME;NAME..."]   # only these FOOT_VARIANTS besides the default
 
 Writes ``real.json`` and ``real.md`` into the output directory:
 - x-io foot-mounted walks (``xio_gait_tracking/short_walk.csv``, ``long_walk.csv``): the
@@ -18,8 +19,9 @@ Writes ``real.json`` and ``real.md`` into the output directory:
   on and off (marked unavailable when the environment is absent);
 - Xsens trials (``ipol_gait_voisard2023/*.json``): pelvis + feet (smoother, no GNSS); per
   foot the share of annotated stances with a zero-velocity flag and the share of flags in an
-  annotated swing, at the IMU samples (the detector) and at the 10 Hz instants (what the
-  estimator applies); the walked distance of each leg of the trip (horizontal displacement
+  annotated swing, at the IMU samples (the detector), at the 10 Hz instants (what the
+  estimator applies) and, with the zero velocity at every stance sample on, at the samples that
+  term uses (runs down to ``stance.sample_min_stance_s``); the walked distance of each leg of the trip (horizontal displacement
   of pelvis and feet from the trial start to the U-turn start, and from the U-turn end to the
   trial end); with the default model and with none of the foot terms;
 - the simulated bike ride (``gnssmocap simulate --scenario biking``, seed 0, 240 s): stance
