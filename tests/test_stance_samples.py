@@ -176,3 +176,21 @@ def test_a_window_takes_its_own_intervals_and_leaves_the_covered_ones_when_asked
     both = np.concatenate([pre.stance[f][:-1] & pre.stance[f][1:] for f in prob.spec.feet])
     assert flag_a[both].sum() > 20  # still feet: most stance samples lie between two stance instants
     assert not flag_u[both].any() and np.array_equal(flag_u[~both], flag_a[~both])
+
+
+def test_preprocessing_gives_the_sample_means_only_when_asked(flat_walk):
+    """``PreprocessConfig.stance_samples`` (set by the estimator when the term is on) adds the
+    means for every foot; without them a problem with the term on refuses to fill its
+    parameters rather than leave the term silently inert."""
+    pre0 = preprocess(flat_walk, PreprocessConfig(gnss_rule="exact"))
+    assert pre0.stance_samples == {}
+    pre1 = preprocess(flat_walk, PreprocessConfig(gnss_rule="exact", stance_samples=True))
+    assert set(pre1.stance_samples) == set(pre1.stance) == {"foot_l", "foot_r"}
+    for f, m in pre1.stance_samples.items():
+        assert m.n.shape == (len(pre1.t_s) - 1,) and m.n.sum() > 100
+        np.testing.assert_array_equal(pre1.increments[f].dv, pre0.increments[f].dv)  # the increments unchanged
+    cfg = _cfg()
+    seg = {n: s.segment for n, s in flat_walk.imus.items()}
+    prob = Problem(make_spec(seg, "full", len(pre0.t_s), cfg, True, "pelvis", height_pairs=()))
+    with pytest.raises(ValueError, match="stance_samples=True"):
+        prob.parameters(pre0, cfg, BodyDimensions.from_height(flat_walk.subject.height_m))

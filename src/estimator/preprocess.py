@@ -79,6 +79,9 @@ class PreprocessConfig:
         the model leaves out (antenna on a rigid pelvis, the next-instant timing error of up to
         one interval), so a receiver claiming better (RTK: 1 cm) must not be believed more.
     stance: the SHOE detector's settings (``StanceConfig``).
+    stance_samples: also integrate the velocity increments from each instant to the stance
+        samples of its interval (``Preprocessed.stance_samples``, for ``terms.stance_samples``;
+        default False: they cost a second detection and integration pass of each foot).
     use_given_contacts: take foot contacts from the session when it has them (default True);
         else (or without them) detect them with SHOE.
     use_given_mounts: take the sensor mounts from the session when it gives all of them.
@@ -120,6 +123,7 @@ class PreprocessConfig:
     sigma_vert_min_m: float = gnss_prep.SIGMA_VERT_MIN_M
     sigma_speed_min_mps: float = gnss_prep.SIGMA_SPEED_MIN_MPS
     stance: StanceConfig = field(default_factory=StanceConfig)
+    stance_samples: bool = False
     use_given_contacts: bool = True
     use_given_mounts: bool = True
     mount_heading: str = "mean"
@@ -488,7 +492,8 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
         else:
             stance[n] = detect_stance(s, t_s, cfg.stance, offsets[n])
             stance_source[n] = "detected"
-            sample_flags[n] = detect_stance_samples(s, cfg.stance, cfg.stance.sample_min_stance_s)
+            if cfg.stance_samples:
+                sample_flags[n] = detect_stance_samples(s, cfg.stance, cfg.stance.sample_min_stance_s)
         _note(log, f"stance {n}: {stance_source[n]}, {int(stance[n].sum())} of {len(t_s)} instants")
     if gnss is not None and stance:
         reach = cfg.contact_reach_legs * BodyDimensions.from_height(
@@ -498,10 +503,11 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
             for a, b, v in dropped:
                 _note(log, f"stance {n}: [{a:.2f}, {b:.2f}] s switched off: GNSS says the body moved at {v:.2f} m/s, "
                            f"{v * (b - a):.2f} m in it (a resting foot allows {reach:.2f} m)")
-                t_n = np.asarray(streams[n].t_s, float) + offsets[n]
-                sample_flags[n] = sample_flags[n] & ~((t_n > a - T_s) & (t_n < b + T_s))
+                if cfg.stance_samples:
+                    t_n = np.asarray(streams[n].t_s, float) + offsets[n]
+                    sample_flags[n] = sample_flags[n] & ~((t_n > a - T_s) & (t_n < b + T_s))
     # the velocity increments to every stance sample (``terms.stance_samples``)
-    for n in stance:
+    for n in stance if cfg.stance_samples else ():
         inc = increments[n]
         stance_samples[n] = stance_sample_means(streams[n], t_s, sample_flags[n], inc.bw_lin, inc.ba_lin, offsets[n],
                                                 cfg.interpolation)

@@ -446,8 +446,11 @@ class Problem:
                 inc = pre.increments[s]
                 ssm = pre.stance_samples.get(s)
                 m = len(kk)
-                if ssm is None:  # no per-sample flags (a hand-made Preprocessed): the term is off
-                    K = inc.K
+                if ssm is None:
+                    if pre.stance.get(s) is not None:
+                        raise ValueError(f"terms.stance_samples is on but the preprocessing has no stance samples of "
+                                         f"{s!r}: preprocess with PreprocessConfig(stance_samples=True)")
+                    K = inc.K  # a foot without stance flags: the term is inert there
                     ssm = StanceSampleMeans(np.zeros(K, int), np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3)),
                                             np.zeros((K, 3, 3)), np.zeros(K), np.zeros((K, 3, 3)), np.zeros((K, 3, 3)),
                                             np.tile([1.0, 0.0, 0.0, 0.0], (K, 1)))
