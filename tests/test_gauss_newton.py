@@ -126,3 +126,40 @@ def test_no_progress_lines_unless_asked(capfd):
         assert st.converged
         err = capfd.readouterr().err
         assert ("toy: iter" in err) == show, err
+
+
+def test_sqp_step_converges_quadratically_on_curved_constraints():
+    """With the constraints' curvature in the Hessian (the SQP step) the toy's circle
+    constraints cost nothing near the optimum: Newton's quadratic convergence, where the
+    linearised-constraint (Gauss-Newton) step converges linearly (x0.16 per iteration here)."""
+    nlp, p, x0 = _toy(40)
+    st = {}
+    for step in ("sqp", "gauss-newton"):
+        opts = SolverOptions(tol=1e-10, backend="gauss-newton", gn_step=step)
+        _, _, _, st[step] = run(make_solver(nlp, opts), nlp, x0, p)
+        assert st[step].converged, (step, st[step].status)
+    assert st["sqp"].iterations <= 6 < st["gauss-newton"].iterations, (st["sqp"].iterations, st["gauss-newton"].iterations)
+    assert abs(st["sqp"].cost - st["gauss-newton"].cost) <= 1e-9 * st["sqp"].cost
+    assert st["sqp"].max_violation < 1e-10
+
+
+def test_inertia_correction_on_a_saddle():
+    """A cost with negative curvature at the start (the exact Hessian indefinite on the
+    constraints' null space): the step is regularised until the KKT matrix's inertia is right
+    (n positive, m negative pivots), so the solver walks downhill to the minimum instead of
+    jumping to the saddle a pure Newton step aims at."""
+    z = ca.SX.sym("z", 2)
+    # f = (z0^2 - 1)^2 / 4 - z1^2 / 2 on the line z0 + z1 = 0.5: along it f' = z0^3 - 2 z0 + 0.5,
+    # a local maximum at z0 = 0.259 (where Newton's step from 0.3 would go) and minima at
+    # z0 = 1.26 and -1.52 (curvature along the line (3 z0^2 - 2) / 2 > 0)
+    f = ca.Function("f", [z, ca.SX.sym("t", 0)], [(z[0] ** 2 - 1) ** 2 / 4 - z[1] ** 2 / 2])
+    line = ca.Function("line", [z, ca.SX.sym("t", 0)], [z[0] + z[1] - 0.5])
+    stages = [Stage("f", "f", "scalar", f, np.array([[0, 1]]), np.zeros((1, 0))),
+              Stage("line", "line", "constraint", line, np.array([[0, 1]]), np.zeros((1, 0)))]
+    nlp = AssembledNLP(2, 0, stages, hessian="exact")
+    x0 = np.array([0.3, 0.2])  # on the line, where the reduced Hessian is negative
+    x, _, _, st = run(make_solver(nlp, SolverOptions(tol=1e-10, backend="gauss-newton")), nlp, x0, np.zeros(0))
+    assert st.converged and st.extra["factorizations"] > st.iterations  # at least one inertia correction
+    z0 = x[0]
+    assert abs(z0 ** 3 - 2 * z0 + 0.5) < 1e-8 and 3 * z0 ** 2 > 2  # stationary, and a minimum
+    assert st.max_violation < 1e-12

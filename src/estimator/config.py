@@ -177,6 +177,7 @@ class Robust:
 #: libhsl and then crashes the process (segmentation fault), which loses the run
 LINEAR_SOLVERS = ("mumps", "spral", "ma27", "ma57", "ma77", "ma86", "pardiso")
 BACKENDS = ("ipopt", "gauss-newton")
+GN_STEPS = ("sqp", "gauss-newton")
 GNSS_ERROR_MODELS = ("white", "markov")
 
 
@@ -224,6 +225,10 @@ class SolverOptions:
         instead of retrying with a larger regularisation.
     mumps_mem_percent: MUMPS' workspace over its estimate (IPOPT's default 1000 %
         allocates 5x what MUMPS uses and faults it in at every factorization; docs/solver.md).
+    gn_step: the Gauss-Newton backend's step: ``sqp`` (default: exact SQP, the constraints'
+        curvature in the Hessian, the KKT matrix factorised by an inertia-revealing LDL^T and
+        regularised like IPOPT's) or ``gauss-newton`` (the constraints linearised, a banded LU;
+        linear convergence where the multipliers are large, docs/solver.md).
     codegen: evaluate the stage functions from generated C (compiled once per stage and
         cached, ``gnssmocap.estimator.codegen``); without a C compiler the run falls back to
         in-process functions with a one-line note. ``$GNSSMOCAP_CODEGEN=off`` switches it off
@@ -243,6 +248,7 @@ class SolverOptions:
     mumps_mem_percent: int = 100
     linear_solver: str = "mumps"
     backend: str = "ipopt"
+    gn_step: str = "sqp"
     codegen: bool = True
     print_level: int = 0
     #: the smoother's first (least-squares) pass, when the robust zero-velocity pass may follow
@@ -261,6 +267,7 @@ class SolverOptions:
             raise InputError(f"solver.max_time_s must be >= 0, got {self.max_time_s}")
         _choice("solver.hessian", self.hessian, ("exact", "gauss-newton"))
         _choice("solver_options.backend", self.backend, BACKENDS)
+        _choice("solver_options.gn_step", self.gn_step, GN_STEPS)
         _choice("solver_options.linear_solver", self.linear_solver, LINEAR_SOLVERS)
         if not (self.neg_curv_test_tol >= 0):
             raise InputError(f"solver_options.neg_curv_test_tol must be >= 0, got {self.neg_curv_test_tol}")

@@ -40,6 +40,7 @@ refused with an ``InputError`` naming the stage (IPOPT solves it).
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -51,12 +52,25 @@ import scipy.sparse.linalg as spla
 from gnssmocap.errors import InputError
 
 S_MAX = 100.0
-#: include the constraints' curvature lambda^T grad^2 g in H (exact SQP). Off: on the 8 s walk
-#: it took 27 iterations against 7 without (the unit-quaternion multipliers are ~1e4 early on
-#: and cut the steps); on a toy circle-constrained problem 5 against 12
-CONSTRAINT_CURVATURE = False
-#: the quasi-definite regularisation of the factorised KKT matrix (removed by one refinement)
+#: ``GNSSMOCAP_GN_TRACE=1``: one line per iteration on stderr (cost, stationarity, violation,
+#: step length, regularisation, penalty, factorizations) — for diagnosing convergence
+_TRACE = os.environ.get("GNSSMOCAP_GN_TRACE", "") not in ("", "0", "off")
+#: the quasi-definite regularisation of the factorised KKT matrix (removed by refinement):
+#: the banded LU's (``step = "gauss-newton"``) and the LDL^T's (``step = "sqp"``)
 REG_X, REG_C = 1e-8, 1e-10
+LDL_REG_X, LDL_REG_C = 1e-8, 1e-13
+#: IPOPT's inertia correction (Waechter & Biegler 2006, section 3.1): the first trial
+#: regularisation, the smallest, the decrease from the last one, the increase
+DELTA_W0, DELTA_W_MIN, KAPPA_MINUS, KAPPA_PLUS = 1e-4, 1e-20, 1.0 / 3.0, 8.0
+DELTA_W_MAX = 1e40
+#: below this the SQP step's regularisation is dropped (tried at zero first); a line search
+#: that cuts the step below STEP_RETRY refactorises with ten times the regularisation, at
+#: most SQP_RETRIES times per iteration
+DELTA_W_ZERO, STEP_RETRY, SQP_RETRIES = 1e-4, 0.1, 4
+#: second-order corrections per rejected full step, at most
+MAX_SOC = 4
+#: refinement steps against the unregularised KKT matrix (at most; stops when converged)
+REFINE_STEPS = 10
 
 
 def _nz_function(name: str, fun: ca.Function, out: int) -> tuple[ca.Function, ca.Sparsity]:
@@ -76,10 +90,13 @@ def _ccs_indices(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
 
 
 class GaussNewtonSolver:
-    """Solves an ``AssembledNLP`` (equality constraints only) by Gauss-Newton/SQP steps.
+    """Solves an ``AssembledNLP`` (equality constraints only) by SQP / Gauss-Newton steps.
 
     Called like ``solve.run`` calls an IPOPT solver: ``solve(x0, p, lam_g0)`` returns
     ``(x, lam_g, info)`` with ``info`` holding status, iterations, factorizations and times.
+    ``options.gn_step`` chooses the step: ``"sqp"`` (the constraints' curvature in the Hessian,
+    the KKT matrix factorised by an inertia-revealing LDL^T and regularised until its inertia is
+    right) or ``"gauss-newton"`` (the constraints linearised, a banded LU).
     """
 
     def __init__(self, nlp, options, name: str = "gauss_newton", callback=None):
@@ -91,6 +108,7 @@ class GaussNewtonSolver:
         self.nlp = nlp
         self.name = name
         self.options = options
+        self.sqp = getattr(options, "gn_step", "sqp") == "sqp"
         self.callback = callback
         fo = nlp.fun_options
         self.f_grad = fo["grad_f"]
@@ -100,16 +118,130 @@ class GaussNewtonSolver:
         self.g_val = nlp.g_fun
         n, m = nlp.n_x, nlp.n_g
         self.n, self.m = n, m
-        # the KKT pattern (full symmetric H, J, J^T, and a diagonal for the regularisation),
-        # assembled once: per iteration only its values are scattered
+        self._Jrow = np.asarray(self.sp_J.row(), dtype=np.int64)
+        self._Jcolind = np.asarray(self.sp_J.colind(), dtype=np.int64)
         cH, rH = _ccs_indices(self.sp_H)
         colH = np.repeat(np.arange(n), np.diff(cH))
         cJ, rJ = _ccs_indices(self.sp_J)
         colJ = np.repeat(np.arange(n), np.diff(cJ))
+        self._lam0 = np.zeros(m)
+        if self.sqp:
+            self._init_ldl(rH, colH, rJ, colJ)
+        else:
+            self._init_banded(rH, colH, rJ, colJ)
+
+    # -- the SQP step's KKT matrix: upper triangle for the LDL^T ---------------------------------
+    def _init_ldl(self, rH, colH, rJ, colJ) -> None:
+        """The upper triangle of ``[H, J^T; J, 0]`` plus its whole diagonal (the slots of the
+        regularisation), assembled once as a pattern: per iteration only its values are
+        scattered. qdldl orders it (AMD) once and refactorises numerically afterwards."""
+        n, m = self.n, self.m
+        if np.any(rH > colH):
+            raise AssertionError("the assembled Hessian is expected as its upper triangle")
+        rows = np.concatenate([rH, colJ, np.arange(n + m)])
+        cols = np.concatenate([colH, n + rJ, np.arange(n + m)])
+        self._ldl_pattern(rows, cols)
+        self._ldl = None
+
+    def _ldl_pattern(self, rows, cols) -> None:
+        N = self.n + self.m
+        nv = len(rows)
+        K = sps.csc_matrix((np.ones(nv), (rows, cols)), shape=(N, N))
+        K.sum_duplicates()
+        K.sort_indices()
+        lin = K.indices.astype(np.int64) + N * np.repeat(np.arange(N, dtype=np.int64), np.diff(K.indptr))
+        pos = np.searchsorted(lin, rows.astype(np.int64) + N * cols.astype(np.int64))
+        self._scatter_u = sps.csr_matrix((np.ones(nv), (pos, np.arange(nv))), shape=(K.nnz, nv))
+        self._Ku = K
+        diag = np.nonzero(K.indices == np.repeat(np.arange(N), np.diff(K.indptr)))[0]
+        self._diag_slots = diag  # slot of (i, i) for i = 0 .. N-1 (every diagonal is in the pattern)
+
+    def _kkt_upper(self, h_nz, j_nz, d_w: float, d_c: float) -> sps.csc_matrix:
+        n, m = self.n, self.m
+        vals = np.concatenate([h_nz, j_nz, np.full(n, d_w), np.full(m, -d_c)])
+        K = self._Ku.copy()
+        K.data = self._scatter_u @ vals
+        return K
+
+    def _factor_ldl(self, Ku: sps.csc_matrix) -> np.ndarray | None:
+        """Factorise (the first time: order and factorise; later: refactorise) and return D,
+        or None when a pivot is zero or not finite."""
+        import qdldl
+
+        try:
+            if self._ldl is None:
+                self._ldl = qdldl.Solver(Ku, upper=True)
+            else:
+                self._ldl.update(Ku, upper=True)
+        except RuntimeError:
+            self._ldl = None
+            return None
+        D = self._ldl.factors()[1]
+        if not np.all(np.isfinite(D)) or np.any(D == 0.0):
+            return None
+        return D
+
+    def _ldl_solver(self, h_nz, j_nz, d_w: float):
+        """The solve function of ``[H + d_w I, J^T; J, 0]`` from the factorised regularised
+        matrix, refined against the unregularised one."""
+        K0u = self._kkt_upper(h_nz, j_nz, d_w, 0.0)
+        dg = K0u.data[self._diag_slots]
+        ldl = self._ldl
+
+        def apply(y):
+            return K0u @ y + K0u.T @ y - dg * y
+
+        n = self.n
+
+        def solve(r: np.ndarray) -> np.ndarray:
+            # each block refined to its own scale: the constraint rows' residual is what the
+            # step leaves of the violation, so it must not hide under the gradient's magnitude
+            y = ldl.solve(r)
+            tol_x = 1e-12 * max(float(np.max(np.abs(r[:n]), initial=0.0)), 1e-300)
+            tol_c = 1e-12 * max(float(np.max(np.abs(r[n:]), initial=0.0)), 1e-300)
+            for _ in range(REFINE_STEPS):
+                res = r - apply(y)
+                if (float(np.max(np.abs(res[:n]), initial=0.0)) <= tol_x
+                        and float(np.max(np.abs(res[n:]), initial=0.0)) <= tol_c):
+                    break
+                y = y + ldl.solve(res)
+            return y
+
+        def curvature(dx: np.ndarray) -> float:
+            """dx^T (H + d_w I) dx."""
+            y = np.concatenate([dx, np.zeros(len(dg) - n)])
+            return float(y @ apply(y))
+
+        solve.curvature = curvature
+        return solve
+
+    def _sqp_step(self, h_nz, j_nz, rhs, d_w: float, d_w_first_raise: float):
+        """The SQP step with IPOPT's inertia correction: the regularisation ``d_w`` of the
+        Hessian (from the given start) is raised until the factorised KKT matrix has n positive
+        and m negative pivots (Sylvester's law of inertia: then ``H + d_w I`` is positive
+        definite on the constraints' null space and the step minimises the local quadratic
+        model). Returns ``(solution, solve function, d_w, factorizations)``, or Nones."""
+        n = self.n
+        k = 0
+        while True:
+            k += 1
+            D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
+            if D is not None and int(np.count_nonzero(D > 0)) == n:
+                kkt = self._ldl_solver(h_nz, j_nz, d_w)
+                return kkt(rhs), kkt, d_w, k
+            d_w = d_w_first_raise if d_w == 0.0 else d_w * KAPPA_PLUS
+            if d_w > DELTA_W_MAX:
+                return None, None, d_w, k
+
+    # -- the Gauss-Newton step's KKT matrix: banded LU ------------------------------------------
+    def _init_banded(self, rH, colH, rJ, colJ) -> None:
+        """The KKT pattern (full symmetric H, J, J^T, and a diagonal for the regularisation),
+        in the banded ordering: each constraint row right after the last variable it touches,
+        so that the time-ordered layout keeps the KKT matrix banded (constants, last in the
+        layout, stay a border); the factorization then needs no fill-reducing ordering and no
+        pivoting."""
+        n, m = self.n, self.m
         off = rH != colH
-        # ordering: each constraint row right after the last variable it touches, so that the
-        # time-ordered layout keeps the KKT matrix banded (constants, last in the layout, stay
-        # a border); the factorization then needs no fill-reducing ordering and no pivoting
         last_var = np.full(m, -1, dtype=np.int64)
         np.maximum.at(last_var, rJ, colJ)
         key = np.concatenate([np.arange(n, dtype=float), last_var + 0.5])
@@ -129,9 +261,7 @@ class GaussNewtonSolver:
         # scatter-add of the triplet values into K's slots as one sparse product
         self._scatter = sps.csr_matrix((np.ones(nv), (pos, np.arange(nv))), shape=(K.nnz, nv))
         self._K = K
-        self._lam0 = np.zeros(m)
 
-    # -- one KKT matrix (in the banded ordering) -----------------------------------------------
     def _kkt(self, h_nz: np.ndarray, j_nz: np.ndarray, reg_x: float, reg_c: float) -> sps.csc_matrix:
         n, m = self.n, self.m
         vals = np.concatenate([h_nz[self._src_H], j_nz, j_nz, np.full(n, reg_x), np.full(m, -reg_c)])
@@ -157,6 +287,40 @@ class GaussNewtonSolver:
 
         return solve(rhs), solve
 
+    def _line_search(self, x, p, phi0: float, dx, d_phi: float, mu: float, kkt):
+        """Backtracking (Armijo) on the l1 merit function from ``x`` along ``dx``; returns
+        ``(ok, x_new, alpha, trials, seconds of linear algebra)``."""
+        n, m = self.n, self.m
+        alpha = 1.0
+        t_soc = 0.0
+        xt = x
+        for ls in range(30):
+            xt = x + alpha * dx
+            phi, _, _ = self._merit(xt, p, mu)
+            if phi <= phi0 + 1e-4 * alpha * d_phi:
+                return True, xt, alpha, ls, t_soc
+            if ls == 0 and m:
+                # second-order corrections (Nocedal & Wright, 2nd ed., eq. 15.36 with the KKT
+                # matrix; repeated up to MAX_SOC times while they reduce the violation, as
+                # IPOPT's): the full step rejected because of the constraints' curvature (unit
+                # quaternions, joints) is pulled back onto them, which avoids the Maratos
+                # effect's short steps
+                x_soc, v_prev = xt, np.inf
+                for _ in range(MAX_SOC):
+                    g_t = np.asarray(self.g_val(x_soc, p)).ravel() - self.nlp.lbg
+                    v_t = float(np.sum(np.abs(g_t)))
+                    if v_t > 0.99 * v_prev:
+                        break
+                    v_prev = v_t
+                    tb = time.perf_counter()
+                    x_soc = x_soc + kkt(np.concatenate([np.zeros(n), -g_t]))[:n]
+                    t_soc += time.perf_counter() - tb  # linear algebra, not function time
+                    phi_soc, f_soc, v_soc = self._merit(x_soc, p, mu)
+                    if phi_soc <= phi0 + 1e-4 * d_phi:
+                        return True, x_soc, alpha, ls, t_soc
+            alpha *= 0.5
+        return False, xt, alpha, 30, t_soc
+
     def _merit(self, x, p, mu) -> tuple[float, float, float]:
         f = float(self.f_val(x, p))
         g = np.asarray(self.g_val(x, p)).ravel()
@@ -173,6 +337,9 @@ class GaussNewtonSolver:
         rhs_g = self.nlp.lbg  # equality: g(x) = lbg = ubg
         mu = 1.0
         delta = 0.0
+        d_w_last = 0.0  # the SQP step's last regularisation
+        n_acc = 0
+        acceptable_iter = int(opt.ipopt.get("acceptable_iter", 15))
         n_fact = 0
         status = "Maximum_Iterations_Exceeded"
         it = 0
@@ -190,7 +357,7 @@ class GaussNewtonSolver:
             g = np.asarray(g).ravel() - rhs_g
             j_nz = np.asarray(j_nz).ravel()
             t_fun += time.perf_counter() - ta
-            Jm = sps.csc_matrix((j_nz, self.sp_J.row(), self.sp_J.colind()), shape=(m, n))
+            Jm = sps.csc_matrix((j_nz, self._Jrow, self._Jcolind), shape=(m, n))
             dual = grad + Jm.T @ lam
             s_d = max(S_MAX, float(np.sum(np.abs(lam))) / max(m, 1)) / S_MAX
             stat = float(np.max(np.abs(dual), initial=0.0))
@@ -205,6 +372,12 @@ class GaussNewtonSolver:
             if stat <= opt.tol * s_d and viol <= opt.constr_viol_tol:
                 status = "Solve_Succeeded"
                 break
+            # IPOPT's acceptable termination: ``acceptable_iter`` consecutive iterates within
+            # ``acceptable_tol`` (the filter asks for one: its windows stop at the level IPOPT's do)
+            n_acc = n_acc + 1 if stat <= opt.acceptable_tol * s_d and viol <= opt.constr_viol_tol else 0
+            if acceptable_iter and n_acc >= acceptable_iter:
+                status = "Solved_To_Acceptable_Level"
+                break
             if it >= opt.max_iter:
                 status = "Maximum_Iterations_Exceeded"
                 break
@@ -212,60 +385,75 @@ class GaussNewtonSolver:
                 status = "Maximum_WallTime_Exceeded"
                 break
             ta = time.perf_counter()
-            # the cost stages' Gauss-Newton Hessian with the constraints linearised (their
-            # curvature left out unless CONSTRAINT_CURVATURE)
-            h_nz = np.asarray(self.f_hess(x, p, 1.0, lam if CONSTRAINT_CURVATURE else self._lam0)).ravel()
+            # the Hessian of the Lagrangian: the cost stages' Gauss-Newton Hessian plus, for the
+            # SQP step, the constraints' curvature lambda^T grad^2 g at the current multipliers
+            h_nz = np.asarray(self.f_hess(x, p, 1.0, lam if self.sqp else self._lam0)).ravel()
             t_fun += time.perf_counter() - ta
             rhs = -np.concatenate([grad, g])
-            # regularise only when needed: a step that is not a descent direction of the merit
-            # function (negative curvature of the constraints in the null space) or a singular
-            # matrix raises delta, as IPOPT's inertia correction would
+            g1 = float(np.sum(np.abs(g)))
             accepted = False
-            for _attempt in range(8):
-                n_fact += 1
-                try:
-                    sol, kkt = self._kkt_solve(h_nz, j_nz, delta, rhs)
-                except RuntimeError:  # exactly singular
-                    sol = None
-                if sol is not None and np.all(np.isfinite(sol)):
-                    dx, lam_new = sol[:n], sol[n:]
-                    mu = 1.1 * float(np.max(np.abs(lam_new), initial=0.0)) + 1e-8
-                    d_phi = float(grad @ dx) - mu * float(np.sum(np.abs(g)))
-                    if d_phi < 0 or (viol <= opt.constr_viol_tol and float(grad @ dx) <= 0):
-                        accepted = True
+            ok = False
+            t_ls = 0.0
+            if self.sqp:
+                # the regularisation: from a tenth of the last one (zero once it is small), raised
+                # until the inertia is right; and raised tenfold when the line search had to cut
+                # the step below STEP_RETRY (the model trusted too far: a Levenberg-Marquardt-like
+                # damping of the Newton step, bounded by SQP_RETRIES refactorizations)
+                d_w = d_w_last / 10.0 if d_w_last / 10.0 >= DELTA_W_ZERO else 0.0
+                first_raise = DELTA_W0 if d_w_last == 0.0 else max(DELTA_W_MIN, KAPPA_MINUS * d_w_last)
+                for retry in range(SQP_RETRIES + 1):
+                    sol, kkt, d_w, k = self._sqp_step(h_nz, j_nz, rhs, d_w, first_raise)
+                    n_fact += k
+                    if sol is None or not np.all(np.isfinite(sol)):
+                        accepted = False
                         break
-                delta = max(1e-8, 10.0 * delta) if delta else 1e-4
+                    dx, lam_new = sol[:n], sol[n:]
+                    # the l1 merit's penalty: above the multipliers, and large enough that the
+                    # step is a descent direction even where the model's curvature along it is
+                    # negative (Nocedal & Wright, 2nd ed., eq. 18.36 with sigma = 1, rho = 0.5)
+                    gdx = float(grad @ dx)
+                    curv = kkt.curvature(dx)
+                    mu = 1.1 * float(np.max(np.abs(lam_new), initial=0.0)) + 1e-8
+                    if g1 > 0:
+                        mu = max(mu, (gdx + 0.5 * max(curv, 0.0)) / (0.5 * g1))
+                    d_phi = gdx - mu * g1
+                    accepted = d_phi < 0 or (viol <= opt.constr_viol_tol and gdx <= 0)
+                    if not accepted:
+                        break
+                    ta = time.perf_counter()
+                    ok, xt, alpha, ls, t_soc = self._line_search(x, p, f + mu * g1, dx, d_phi, mu, kkt)
+                    t_ls += time.perf_counter() - ta - t_soc
+                    if ok and alpha >= STEP_RETRY:
+                        break
+                    if retry < SQP_RETRIES:
+                        first_raise = d_w = max(DELTA_W0, 10.0 * d_w)
+                d_w_last = d_w
+            else:
+                # regularise only when needed: a step that is not a descent direction of the merit
+                # function or a singular matrix raises delta
+                for _attempt in range(8):
+                    n_fact += 1
+                    try:
+                        sol, kkt = self._kkt_solve(h_nz, j_nz, delta, rhs)
+                    except RuntimeError:  # exactly singular
+                        sol = None
+                    if sol is not None and np.all(np.isfinite(sol)):
+                        dx, lam_new = sol[:n], sol[n:]
+                        mu = 1.1 * float(np.max(np.abs(lam_new), initial=0.0)) + 1e-8
+                        d_phi = float(grad @ dx) - mu * g1
+                        if d_phi < 0 or (viol <= opt.constr_viol_tol and float(grad @ dx) <= 0):
+                            accepted = True
+                            break
+                    delta = max(1e-8, 10.0 * delta) if delta else 1e-4
+                if accepted:
+                    delta = delta / 10.0 if delta > 1e-8 else 0.0
+                    ta = time.perf_counter()
+                    ok, xt, alpha, ls, t_soc = self._line_search(x, p, f + mu * g1, dx, d_phi, mu, kkt)
+                    t_ls += time.perf_counter() - ta - t_soc
             if not accepted:
                 status = "Error_In_Step_Computation"
                 break
-            delta = delta / 10.0 if delta > 1e-8 else 0.0
-            # backtracking (Armijo) on the l1 merit function
-            phi0 = f + mu * float(np.sum(np.abs(g)))
-            alpha = 1.0
-            ok = False
-            ta = time.perf_counter()
-            t_soc = 0.0
-            for ls in range(30):
-                xt = x + alpha * dx
-                phi, _, _ = self._merit(xt, p, mu)
-                if phi <= phi0 + 1e-4 * alpha * d_phi:
-                    ok = True
-                    break
-                if ls == 0 and m:
-                    # second-order correction (Nocedal & Wright, 2nd ed., eq. 15.36 with the
-                    # KKT matrix): the full step rejected because of the constraints'
-                    # curvature (unit quaternions, joints) is pulled back onto them, which
-                    # avoids the Maratos effect's short steps
-                    g_t = np.asarray(self.g_val(xt, p)).ravel() - rhs_g
-                    tb = time.perf_counter()
-                    x_soc = xt + kkt(np.concatenate([np.zeros(n), -g_t]))[:n]
-                    t_soc += time.perf_counter() - tb  # linear algebra, not function time
-                    phi_soc, _, _ = self._merit(x_soc, p, mu)
-                    if phi_soc <= phi0 + 1e-4 * d_phi:
-                        xt, ok = x_soc, True
-                        break
-                alpha *= 0.5
-            t_fun += time.perf_counter() - ta - t_soc
+            t_fun += t_ls
             it += 1
             if not ok:
                 # no decrease of the merit function along a descent direction: at the level of
@@ -275,6 +463,10 @@ class GaussNewtonSolver:
                 else:
                     status = "Line_Search_Failed"
                 break
+            if _TRACE:
+                print(f"[gn] it {it} f {f:.10e} stat {stat:.2e} (tol {opt.tol * s_d:.1e}) viol {viol:.2e} alpha {alpha:.3g} "
+                      f"ls {ls} dw {d_w_last if self.sqp else delta:.1e} mu {mu:.2e} dphi {d_phi:.2e} |dx| {np.max(np.abs(dx)):.2e} "
+                      f"|lam| {np.max(np.abs(lam_new), initial=0):.2e} nf {n_fact}", file=sys.stderr)
             x = xt
             lam = lam + alpha * (lam_new - lam)
             if alpha < 1e-6 and stat <= opt.acceptable_tol * s_d and viol <= opt.constr_viol_tol:

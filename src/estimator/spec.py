@@ -171,8 +171,10 @@ def make_spec(
         hips=tuple(hips),
         legs=tuple(legs),
         position_prior_sensors=pp,
-        # the Gauss-Newton backend steps on J^T J whatever the IPOPT setting
-        hessian="gauss-newton" if cfg.solver_options.backend == "gauss-newton" else cfg.solver_options.hessian,
+        # the Gauss-Newton backend's Gauss-Newton step steps on J^T J whatever the IPOPT setting;
+        # its SQP step takes the Lagrangian's Hessian as IPOPT does (exact by default)
+        hessian=("gauss-newton" if cfg.solver_options.backend == "gauss-newton" and cfg.solver_options.gn_step == "gauss-newton"
+                 else cfg.solver_options.hessian),
         arrival_prior=arrival_prior,
         departure_prior=departure_prior,
         gnss_loss=cfg.robust.loss,
