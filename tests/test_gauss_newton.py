@@ -44,9 +44,10 @@ def test_smoother_reaches_ipopts_optimum(scenario):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: with the Gauss-Newton backend not every filter window converges "
-                   "yet (docs/solver.md); strict, so that a fix shows")
-def test_filter_window_reaches_ipopts_optimum(walk7):
+@pytest.mark.xfail(strict=True, reason="a recursion, not one optimum: at one window of this walk (3.5 s) the SQP "
+                   "step reaches another local minimum, 0.57 lower in cost, than IPOPT, and the filters part from there "
+                   "(docs/solver.md); per window the backends agree (next test)")
+def test_filter_reaches_ipopts_estimates(walk7):
     s = walk7
     sets = ["solver=filter", "window=4", "filter_tol=1e-9", "filter_max_iter=30"]
     ref = api.estimate(s, EstimatorConfig().with_overrides(sets), codegen=False)
@@ -54,6 +55,46 @@ def test_filter_window_reaches_ipopts_optimum(walk7):
     assert ref.converged and gn.converged
     _, dstate = _compare(ref, gn)
     assert dstate < 1e-4
+
+
+@pytest.mark.slow
+def test_filter_window_reaches_ipopts_optimum(walk7, monkeypatch):
+    """Every window of an IPOPT filter run, solved again from the same warm start by both
+    backends to a tight tolerance: the Gauss-Newton backend converges on every window and
+    reaches IPOPT's optimum (objective 1e-6 relative, states 1e-4, constraints 1e-8), or a
+    local minimum no higher than IPOPT's (the windows are not convex: counted, and rare)."""
+    import gnssmocap.estimator.solve as solve_mod
+
+    windows = []
+    orig = solve_mod.run
+
+    def record(solver, nlp, x0, p, **kw):
+        windows.append((nlp, np.array(x0, dtype=float), np.array(p, dtype=float)))
+        return orig(solver, nlp, x0, p, **kw)
+
+    monkeypatch.setattr(solve_mod, "run", record)
+    sets = ["solver=filter", "window=4", "filter_tol=1e-9", "filter_max_iter=30"]
+    api.estimate(walk7, EstimatorConfig().with_overrides(sets), codegen=False)
+    monkeypatch.setattr(solve_mod, "run", orig)
+    assert len(windows) > 50
+    solvers = {}
+    other_minimum = 0
+    for nlp, x0, p in windows:
+        if id(nlp) not in solvers:
+            solvers[id(nlp)] = (make_solver(nlp, SolverOptions(tol=1e-9)),
+                                make_solver(nlp, SolverOptions(tol=1e-9, backend="gauss-newton")))
+        si, sg = solvers[id(nlp)]
+        x_i, _, _, st_i = run(si, nlp, x0, p, cost_terms=False)
+        x_g, _, _, st_g = run(sg, nlp, x0, p, cost_terms=False)
+        assert st_i.converged and st_g.converged, (st_i.status, st_g.status)
+        assert st_g.max_violation < 1e-8
+        dcost = (st_g.cost - st_i.cost) / abs(st_i.cost)
+        assert dcost < 1e-6, dcost  # never a worse point than IPOPT's
+        if dcost > -1e-6:
+            assert np.max(np.abs(x_i - x_g)) < 1e-4
+        else:
+            other_minimum += 1
+    assert other_minimum <= 2, other_minimum
 
 
 def test_non_convergence_is_reported(walk7):

@@ -60,8 +60,9 @@ _TRACE = os.environ.get("GNSSMOCAP_GN_TRACE", "") not in ("", "0", "off")
 REG_X, REG_C = 1e-8, 1e-10
 LDL_REG_X, LDL_REG_C = 1e-8, 1e-13
 #: IPOPT's inertia correction (Waechter & Biegler 2006, section 3.1): the first trial
-#: regularisation, the smallest, the decrease from the last one, the increase
-DELTA_W0, DELTA_W_MIN, KAPPA_MINUS, KAPPA_PLUS = 1e-4, 1e-20, 1.0 / 3.0, 8.0
+#: regularisation, the smallest, the decrease from the last one, the increases (when the last
+#: iteration needed none / later)
+DELTA_W0, DELTA_W_MIN, KAPPA_MINUS, KAPPA_PLUS_FIRST, KAPPA_PLUS = 1e-4, 1e-20, 1.0 / 3.0, 100.0, 8.0
 DELTA_W_MAX = 1e40
 #: below this the SQP step's regularisation is dropped (tried at zero first); a line search
 #: that cuts the step below STEP_RETRY refactorises with ten times the regularisation, at
@@ -69,8 +70,8 @@ DELTA_W_MAX = 1e40
 DELTA_W_ZERO, STEP_RETRY, SQP_RETRIES = 1e-4, 0.1, 4
 #: second-order corrections per rejected full step, at most
 MAX_SOC = 4
-#: refinement steps against the unregularised KKT matrix (at most; stops when converged)
-REFINE_STEPS = 10
+#: refinement against the unregularised KKT matrix: at most REFINE_STEPS, to REFINE_TOL relative
+REFINE_STEPS, REFINE_TOL = 10, 1e-10
 
 
 def _nz_function(name: str, fun: ca.Function, out: int) -> tuple[ca.Function, ca.Sparsity]:
@@ -186,6 +187,7 @@ class GaussNewtonSolver:
         matrix, refined against the unregularised one."""
         K0u = self._kkt_upper(h_nz, j_nz, d_w, 0.0)
         dg = K0u.data[self._diag_slots]
+        viol_tol = float(self.options.constr_viol_tol)
         ldl = self._ldl
 
         def apply(y):
@@ -196,14 +198,20 @@ class GaussNewtonSolver:
         def solve(r: np.ndarray) -> np.ndarray:
             # each block refined to its own scale: the constraint rows' residual is what the
             # step leaves of the violation, so it must not hide under the gradient's magnitude
+            # (relative, and for the constraint rows at most a thousandth of constr_viol_tol: a
+            # relative target on a right-hand side at rounding level is out of reach)
             y = ldl.solve(r)
-            tol_x = 1e-12 * max(float(np.max(np.abs(r[:n]), initial=0.0)), 1e-300)
-            tol_c = 1e-12 * max(float(np.max(np.abs(r[n:]), initial=0.0)), 1e-300)
+            tol_x = REFINE_TOL * float(np.max(np.abs(r[:n]), initial=0.0))
+            tol_c = max(REFINE_TOL * float(np.max(np.abs(r[n:]), initial=0.0)), 1e-3 * viol_tol)
+            last = np.inf
             for _ in range(REFINE_STEPS):
                 res = r - apply(y)
-                if (float(np.max(np.abs(res[:n]), initial=0.0)) <= tol_x
-                        and float(np.max(np.abs(res[n:]), initial=0.0)) <= tol_c):
+                e_x = float(np.max(np.abs(res[:n]), initial=0.0))
+                e_c = float(np.max(np.abs(res[n:]), initial=0.0))
+                err = max(e_x / max(tol_x, 1e-300), e_c / tol_c)
+                if err <= 1.0 or err > 0.5 * last:  # met, or stalled at rounding
                     break
+                last = err
                 y = y + ldl.solve(res)
             return y
 
@@ -215,7 +223,7 @@ class GaussNewtonSolver:
         solve.curvature = curvature
         return solve
 
-    def _sqp_step(self, h_nz, j_nz, rhs, d_w: float, d_w_first_raise: float):
+    def _sqp_step(self, h_nz, j_nz, rhs, d_w: float, d_w_first_raise: float, kappa: float):
         """The SQP step with IPOPT's inertia correction: the regularisation ``d_w`` of the
         Hessian (from the given start) is raised until the factorised KKT matrix has n positive
         and m negative pivots (Sylvester's law of inertia: then ``H + d_w I`` is positive
@@ -229,7 +237,7 @@ class GaussNewtonSolver:
             if D is not None and int(np.count_nonzero(D > 0)) == n:
                 kkt = self._ldl_solver(h_nz, j_nz, d_w)
                 return kkt(rhs), kkt, d_w, k
-            d_w = d_w_first_raise if d_w == 0.0 else d_w * KAPPA_PLUS
+            d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
             if d_w > DELTA_W_MAX:
                 return None, None, d_w, k
 
@@ -402,7 +410,8 @@ class GaussNewtonSolver:
                 d_w = d_w_last / 10.0 if d_w_last / 10.0 >= DELTA_W_ZERO else 0.0
                 first_raise = DELTA_W0 if d_w_last == 0.0 else max(DELTA_W_MIN, KAPPA_MINUS * d_w_last)
                 for retry in range(SQP_RETRIES + 1):
-                    sol, kkt, d_w, k = self._sqp_step(h_nz, j_nz, rhs, d_w, first_raise)
+                    kappa = KAPPA_PLUS_FIRST if d_w_last == 0.0 else KAPPA_PLUS
+                    sol, kkt, d_w, k = self._sqp_step(h_nz, j_nz, rhs, d_w, first_raise, kappa)
                     n_fact += k
                     if sol is None or not np.all(np.isfinite(sol)):
                         accepted = False
@@ -425,6 +434,8 @@ class GaussNewtonSolver:
                     t_ls += time.perf_counter() - ta - t_soc
                     if ok and alpha >= STEP_RETRY:
                         break
+                    if abs(d_phi) <= 1e-14 * max(abs(f), 1.0):
+                        break  # a decrease at the level of rounding: damping cannot help
                     if retry < SQP_RETRIES:
                         first_raise = d_w = max(DELTA_W0, 10.0 * d_w)
                 d_w_last = d_w
@@ -467,8 +478,12 @@ class GaussNewtonSolver:
                 print(f"[gn] it {it} f {f:.10e} stat {stat:.2e} (tol {opt.tol * s_d:.1e}) viol {viol:.2e} alpha {alpha:.3g} "
                       f"ls {ls} dw {d_w_last if self.sqp else delta:.1e} mu {mu:.2e} dphi {d_phi:.2e} |dx| {np.max(np.abs(dx)):.2e} "
                       f"|lam| {np.max(np.abs(lam_new), initial=0):.2e} nf {n_fact}", file=sys.stderr)
+            tiny = float(np.max(np.abs(xt - x) / (1.0 + np.abs(x)), initial=0.0)) <= 10.0 * np.finfo(float).eps
             x = xt
             lam = lam + alpha * (lam_new - lam)
+            if tiny and stat <= opt.acceptable_tol * s_d and viol <= opt.constr_viol_tol:
+                status = "Solved_To_Acceptable_Level"  # steps at the level of rounding (IPOPT's tiny step)
+                break
             if alpha < 1e-6 and stat <= opt.acceptable_tol * s_d and viol <= opt.constr_viol_tol:
                 status = "Solved_To_Acceptable_Level"  # steps at the level of rounding
                 break
