@@ -304,7 +304,7 @@ class GaussNewtonSolver:
         xt = x
         for ls in range(30):
             xt = x + alpha * dx
-            phi, _, _ = self._merit(xt, p, mu)
+            phi, _, _, g_t = self._merit(xt, p, mu)
             if phi <= phi0 + 1e-4 * alpha * d_phi:
                 return True, xt, alpha, ls, t_soc
             if ls == 0 and m:
@@ -315,7 +315,6 @@ class GaussNewtonSolver:
                 # effect's short steps
                 x_soc, v_prev = xt, np.inf
                 for _ in range(MAX_SOC):
-                    g_t = np.asarray(self.g_val(x_soc, p)).ravel() - self.nlp.lbg
                     v_t = float(np.sum(np.abs(g_t)))
                     if v_t > 0.99 * v_prev:
                         break
@@ -323,17 +322,19 @@ class GaussNewtonSolver:
                     tb = time.perf_counter()
                     x_soc = x_soc + kkt(np.concatenate([np.zeros(n), -g_t]))[:n]
                     t_soc += time.perf_counter() - tb  # linear algebra, not function time
-                    phi_soc, f_soc, v_soc = self._merit(x_soc, p, mu)
+                    phi_soc, _, _, g_t = self._merit(x_soc, p, mu)
                     if phi_soc <= phi0 + 1e-4 * d_phi:
                         return True, x_soc, alpha, ls, t_soc
             alpha *= 0.5
         return False, xt, alpha, 30, t_soc
 
-    def _merit(self, x, p, mu) -> tuple[float, float, float]:
-        f = float(self.f_val(x, p))
-        g = np.asarray(self.g_val(x, p)).ravel()
-        viol1 = float(np.sum(np.abs(g - self.nlp.lbg)))
-        return f + mu * viol1, f, viol1
+    def _merit(self, x, p, mu) -> tuple[float, float, float, np.ndarray]:
+        """phi = f + mu ||g - lbg||_1 at x, f, the l1 violation and g - lbg (``p`` a DM)."""
+        xd = ca.DM(x)
+        f = float(self.f_val(xd, p))
+        g = np.asarray(self.g_val(xd, p)).ravel() - self.nlp.lbg
+        viol1 = float(np.sum(np.abs(g)))
+        return f + mu * viol1, f, viol1, g
 
     def solve(self, x0: np.ndarray, p: np.ndarray, lam_g0: np.ndarray | None = None):
         opt = self.options
@@ -342,6 +343,9 @@ class GaussNewtonSolver:
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
+        # the parameters as a DM once: converting the numpy vector (~600 k entries on the 80 s
+        # walk) at every call cost 0.3 s, ten times the evaluation itself
+        p = ca.DM(np.asarray(p, dtype=float))
         rhs_g = self.nlp.lbg  # equality: g(x) = lbg = ubg
         mu = 1.0
         delta = 0.0
@@ -358,10 +362,11 @@ class GaussNewtonSolver:
         show = self.callback is not None and getattr(self.callback, "show", True)
         while True:
             ta = time.perf_counter()
-            f, grad = self.f_grad(x, p)
+            xd = ca.DM(x)
+            f, grad = self.f_grad(xd, p)
             f = float(f)
             grad = np.asarray(grad).ravel()
-            g, j_nz = self.f_jac(x, p)
+            g, j_nz = self.f_jac(xd, p)
             g = np.asarray(g).ravel() - rhs_g
             j_nz = np.asarray(j_nz).ravel()
             t_fun += time.perf_counter() - ta
@@ -395,7 +400,7 @@ class GaussNewtonSolver:
             ta = time.perf_counter()
             # the Hessian of the Lagrangian: the cost stages' Gauss-Newton Hessian plus, for the
             # SQP step, the constraints' curvature lambda^T grad^2 g at the current multipliers
-            h_nz = np.asarray(self.f_hess(x, p, 1.0, lam if self.sqp else self._lam0)).ravel()
+            h_nz = np.asarray(self.f_hess(xd, p, 1.0, ca.DM(lam if self.sqp else self._lam0))).ravel()
             t_fun += time.perf_counter() - ta
             rhs = -np.concatenate([grad, g])
             g1 = float(np.sum(np.abs(g)))
