@@ -204,3 +204,19 @@ def test_inertia_correction_on_a_saddle():
     z0 = x[0]
     assert abs(z0 ** 3 - 2 * z0 + 0.5) < 1e-8 and 3 * z0 ** 2 > 2  # stationary, and a minimum
     assert st.max_violation < 1e-12
+
+
+def test_step_option():
+    """``solver_options.gn_step``: ``sqp`` by default, the Gauss-Newton step one value away; the
+    SQP step takes IPOPT's Hessian setting, the Gauss-Newton step J^T J."""
+    from gnssmocap.estimator.spec import make_spec
+
+    assert SolverOptions().gn_step == "sqp"
+    with pytest.raises(InputError, match="gn_step"):
+        SolverOptions(gn_step="newton")
+    for sets, want in ((["solver_options.backend=gauss-newton"], "exact"),
+                       (["solver_options.backend=gauss-newton", "solver_options.gn_step=gauss-newton"], "gauss-newton"),
+                       (["solver_options.backend=gauss-newton", "solver_options.hessian=gauss-newton"], "gauss-newton")):
+        cfg = EstimatorConfig().with_overrides(sets)
+        spec = make_spec({"pelvis": "pelvis"}, "single", 3, cfg, False, None)
+        assert spec.hessian == want, sets
