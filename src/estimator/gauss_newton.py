@@ -1,36 +1,56 @@
-"""A Gauss-Newton / SQP backend beside IPOPT (``solver_options.backend = "gauss-newton"``).
+"""An SQP / Gauss-Newton backend beside IPOPT (``solver_options.backend = "gauss-newton"``).
 
 The same assembled NLP (``gnssmocap.estimator.assembly``: the same stage functions, compiled
-or in-process, the same hard constraints) is solved by equality-constrained Gauss-Newton steps:
+or in-process, the same hard constraints) is solved by equality-constrained Newton-type steps:
 at the iterate x with multipliers lambda,
 
     [ H + delta I   J^T ] [ dx         ]   [ -grad f(x) ]
     [ J             0   ] [ lambda_new ] = [ -g(x)      ]
 
-with H the assembled Gauss-Newton Hessian of the cost (J_r^T J_r for the least-squares
-stages, the IRLS weight for robust ones, the quadratic stages' own matrix; the constraints are
-linearised, their curvature left out — see ``solve``), J the constraint Jacobian, and delta a
-regularisation that is raised only when the step is not a descent direction of the merit
-function. A second-order correction keeps full steps along the curved constraints. The KKT matrix is factorised by SuperLU (``scipy.sparse.linalg.splu``) in a banded ordering:
-the layout orders the variables by instant, and each constraint row is placed right after the
-last variable it touches, so the matrix is banded in time; the constant unknowns
-(accelerometer biases and whatever constants a layout appends after them) come last in the
-layout and form a bordered (arrowhead) block. Nothing here knows which variable is which: the
-ordering follows from the sparsity alone. The factorised matrix is made quasi-definite by a
-tiny regularisation (stable without pivoting) which one step of iterative refinement removes.
+with J the constraint Jacobian and, per ``solver_options.gn_step``:
+
+- ``"sqp"`` (default): H the Hessian of the Lagrangian f + lambda^T g as IPOPT uses it (the
+  cost's exact Hessian by default, ``solver_options.hessian``, and the constraints' curvature
+  at the current multipliers). The KKT matrix is factorised as L D L^T by ``qdldl`` (AMD
+  ordering once, a numeric refactorization per iteration) in the quasi-definite form
+  ``[H + (delta + 1e-8) I, J^T; J, -1e-13 I]``; by Sylvester's law of inertia the signs of D
+  count the positive and negative eigenvalues, and delta is raised (IPOPT's inertia
+  correction, Waechter & Biegler 2006, section 3.1) until there are n positive and m negative
+  ones, i.e. ``H + delta I`` is positive definite on the constraints' null space. Delta starts
+  from a tenth of the last iteration's (zero once small) and is raised tenfold when the line
+  search cuts the step below ``STEP_RETRY`` (a Levenberg-Marquardt-like damping that fades as
+  the steps become full). Iterative refinement against the unregularised matrix, each block to
+  its own scale, removes the static regularisation. Quadratic convergence near a regular
+  optimum.
+- ``"gauss-newton"``: H the assembled Gauss-Newton Hessian of the cost (J_r^T J_r for the
+  least-squares stages, the IRLS weight for robust ones, the quadratic stages' own matrix; the
+  constraints linearised, their curvature left out), delta raised only when the step is not a
+  descent direction of the merit function; the KKT matrix factorised by SuperLU
+  (``scipy.sparse.linalg.splu``) in a banded ordering: the layout orders the variables by
+  instant, and each constraint row is placed right after the last variable it touches, so the
+  matrix is banded in time; the constant unknowns (accelerometer biases and whatever constants
+  a layout appends after them) come last in the layout and form a bordered (arrowhead) block,
+  made quasi-definite by a tiny regularisation (stable without pivoting) which one refinement
+  step removes. Linear convergence where the multipliers are large (docs/solver.md).
+
+Nothing here knows which variable is which: orderings follow from the sparsity alone.
 
 Globalisation: a backtracking line search on the exact l1 merit function
 ``phi(x) = f(x) + mu ||g(x)||_1`` with ``mu`` 1.1 times the largest new multiplier, updated
-every iteration (Nocedal & Wright, Numerical Optimization, 2nd ed., section 18.3 / algorithm
-18.3; a monotone mu kept the far-from-optimum multipliers of the first step and cut later steps
-to a few per cent).
+every iteration, and for the SQP step at least what makes the step a descent direction where the
+model's curvature along it is negative (Nocedal & Wright, Numerical Optimization, 2nd ed.,
+section 18.3, eq. 18.36; a monotone mu kept the far-from-optimum multipliers of the first step
+and cut later steps to a few per cent); up to ``MAX_SOC`` second-order corrections pull a
+rejected full step back onto the curved constraints (the Maratos effect).
 
 Termination (the same measures as IPOPT's): stationarity
 ``s_f ||grad f + J^T lambda||_inf <= tol * s_d`` with IPOPT's gradient-based objective scaling
 ``s_f = min(1, 100 / ||grad f(x0)||_inf)`` and multiplier scaling
 ``s_d = max(s_max, ||lambda||_1 / m) / s_max`` (s_max = 100), and feasibility
-``||g||_inf <= constr_viol_tol``; ``Solved_To_Acceptable_Level`` when the merit function can no
-longer decrease (rounding) with stationarity within ``acceptable_tol``. Anything else — the iteration limit, a line search that
+``||g||_inf <= constr_viol_tol``; ``Solved_To_Acceptable_Level`` after IPOPT's
+``acceptable_iter`` (``options.ipopt``, 15 by default) consecutive iterates within
+``acceptable_tol``, or when the merit function can no longer decrease or the step is at the
+level of rounding with stationarity within ``acceptable_tol``. Anything else — the iteration limit, a line search that
 cannot decrease the merit function, a singular KKT matrix — is reported as not converged with
 its reason, never as success.
 
