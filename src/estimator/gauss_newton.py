@@ -418,8 +418,9 @@ class GaussNewtonSolver:
                 status = "Maximum_WallTime_Exceeded"
                 break
             ta = time.perf_counter()
-            # the Hessian of the Lagrangian: the cost stages' Gauss-Newton Hessian plus, for the
-            # SQP step, the constraints' curvature lambda^T grad^2 g at the current multipliers
+            # the Hessian of the Lagrangian as assembled (the SQP step: exact by default, with the
+            # constraints' curvature lambda^T grad^2 g at the current multipliers; the
+            # Gauss-Newton step: the cost's J^T J, the constraints linearised)
             h_nz = np.asarray(self.f_hess(xd, p, 1.0, ca.DM(lam if self.sqp else self._lam0))).ravel()
             t_fun += time.perf_counter() - ta
             rhs = -np.concatenate([grad, g])
