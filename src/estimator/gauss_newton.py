@@ -146,6 +146,7 @@ class GaussNewtonSolver:
         cJ, rJ = _ccs_indices(self.sp_J)
         colJ = np.repeat(np.arange(n), np.diff(cJ))
         self._lam0 = np.zeros(m)
+        self._d_w_start = 0.0
         if self.sqp:
             self._init_ldl(rH, colH, rJ, colJ)
         else:
@@ -369,7 +370,10 @@ class GaussNewtonSolver:
         rhs_g = self.nlp.lbg  # equality: g(x) = lbg = ubg
         mu = 1.0
         delta = 0.0
-        d_w_last = 0.0  # the SQP step's last regularisation
+        # the SQP step's last regularisation; a repeated solve of this problem (the filter's next
+        # window, a warm-started re-solve) starts from what the last solve's first step needed
+        d_w_last = self._d_w_start
+        first_iteration = True
         n_acc = 0
         acceptable_iter = int(opt.ipopt.get("acceptable_iter", 15))
         n_fact = 0
@@ -465,6 +469,8 @@ class GaussNewtonSolver:
                     if retry < SQP_RETRIES:
                         first_raise = d_w = max(DELTA_W0, 10.0 * d_w)
                 d_w_last = d_w
+                if first_iteration:
+                    self._d_w_start, first_iteration = d_w, False
             else:
                 # regularise only when needed: a step that is not a descent direction of the merit
                 # function or a singular matrix raises delta
