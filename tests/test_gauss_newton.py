@@ -44,9 +44,10 @@ def test_smoother_reaches_ipopts_optimum(scenario):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: with the Gauss-Newton backend not every filter window converges "
-                   "yet (docs/solver.md); strict, so that a fix shows")
-def test_filter_window_reaches_ipopts_optimum(walk7):
+@pytest.mark.xfail(strict=True, reason="a recursion, not one optimum: at one window of this walk (3.5 s) the SQP "
+                   "step reaches another local minimum, 0.57 lower in cost, than IPOPT, and the filters part from there "
+                   "(docs/solver.md); per window the backends agree (next test)")
+def test_filter_reaches_ipopts_estimates(walk7):
     s = walk7
     sets = ["solver=filter", "window=4", "filter_tol=1e-9", "filter_max_iter=30"]
     ref = api.estimate(s, EstimatorConfig().with_overrides(sets), codegen=False)
@@ -54,6 +55,46 @@ def test_filter_window_reaches_ipopts_optimum(walk7):
     assert ref.converged and gn.converged
     _, dstate = _compare(ref, gn)
     assert dstate < 1e-4
+
+
+@pytest.mark.slow
+def test_filter_window_reaches_ipopts_optimum(walk7, monkeypatch):
+    """Every window of an IPOPT filter run, solved again from the same warm start by both
+    backends to a tight tolerance: the Gauss-Newton backend converges on every window and
+    reaches IPOPT's optimum (objective 1e-6 relative, states 1e-4, constraints 1e-8), or a
+    local minimum no higher than IPOPT's (the windows are not convex: counted, and rare)."""
+    import gnssmocap.estimator.solve as solve_mod
+
+    windows = []
+    orig = solve_mod.run
+
+    def record(solver, nlp, x0, p, **kw):
+        windows.append((nlp, np.array(x0, dtype=float), np.array(p, dtype=float)))
+        return orig(solver, nlp, x0, p, **kw)
+
+    monkeypatch.setattr(solve_mod, "run", record)
+    sets = ["solver=filter", "window=4", "filter_tol=1e-9", "filter_max_iter=30"]
+    api.estimate(walk7, EstimatorConfig().with_overrides(sets), codegen=False)
+    monkeypatch.setattr(solve_mod, "run", orig)
+    assert len(windows) > 50
+    solvers = {}
+    other_minimum = 0
+    for nlp, x0, p in windows:
+        if id(nlp) not in solvers:
+            solvers[id(nlp)] = (make_solver(nlp, SolverOptions(tol=1e-9)),
+                                make_solver(nlp, SolverOptions(tol=1e-9, backend="gauss-newton")))
+        si, sg = solvers[id(nlp)]
+        x_i, _, _, st_i = run(si, nlp, x0, p, cost_terms=False)
+        x_g, _, _, st_g = run(sg, nlp, x0, p, cost_terms=False)
+        assert st_i.converged and st_g.converged, (st_i.status, st_g.status)
+        assert st_g.max_violation < 1e-8
+        dcost = (st_g.cost - st_i.cost) / abs(st_i.cost)
+        assert dcost < 1e-6, dcost  # never a worse point than IPOPT's
+        if dcost > -1e-6:
+            assert np.max(np.abs(x_i - x_g)) < 1e-4
+        else:
+            other_minimum += 1
+    assert other_minimum <= 2, other_minimum
 
 
 def test_non_convergence_is_reported(walk7):
@@ -126,3 +167,56 @@ def test_no_progress_lines_unless_asked(capfd):
         assert st.converged
         err = capfd.readouterr().err
         assert ("toy: iter" in err) == show, err
+
+
+def test_sqp_step_converges_quadratically_on_curved_constraints():
+    """With the constraints' curvature in the Hessian (the SQP step) the toy's circle
+    constraints cost nothing near the optimum: Newton's quadratic convergence, where the
+    linearised-constraint (Gauss-Newton) step converges linearly (x0.16 per iteration here)."""
+    nlp, p, x0 = _toy(40)
+    st = {}
+    for step in ("sqp", "gauss-newton"):
+        opts = SolverOptions(tol=1e-10, backend="gauss-newton", gn_step=step)
+        _, _, _, st[step] = run(make_solver(nlp, opts), nlp, x0, p)
+        assert st[step].converged, (step, st[step].status)
+    assert st["sqp"].iterations <= 6 < st["gauss-newton"].iterations, (st["sqp"].iterations, st["gauss-newton"].iterations)
+    assert abs(st["sqp"].cost - st["gauss-newton"].cost) <= 1e-9 * st["sqp"].cost
+    assert st["sqp"].max_violation < 1e-10
+
+
+def test_inertia_correction_on_a_saddle():
+    """A cost with negative curvature at the start (the exact Hessian indefinite on the
+    constraints' null space): the step is regularised until the KKT matrix's inertia is right
+    (n positive, m negative pivots), so the solver walks downhill to the minimum instead of
+    jumping to the saddle a pure Newton step aims at."""
+    z = ca.SX.sym("z", 2)
+    # f = (z0^2 - 1)^2 / 4 - z1^2 / 2 on the line z0 + z1 = 0.5: along it f' = z0^3 - 2 z0 + 0.5,
+    # a local maximum at z0 = 0.259 (where Newton's step from 0.3 would go) and minima at
+    # z0 = 1.26 and -1.52 (curvature along the line (3 z0^2 - 2) / 2 > 0)
+    f = ca.Function("f", [z, ca.SX.sym("t", 0)], [(z[0] ** 2 - 1) ** 2 / 4 - z[1] ** 2 / 2])
+    line = ca.Function("line", [z, ca.SX.sym("t", 0)], [z[0] + z[1] - 0.5])
+    stages = [Stage("f", "f", "scalar", f, np.array([[0, 1]]), np.zeros((1, 0))),
+              Stage("line", "line", "constraint", line, np.array([[0, 1]]), np.zeros((1, 0)))]
+    nlp = AssembledNLP(2, 0, stages, hessian="exact")
+    x0 = np.array([0.3, 0.2])  # on the line, where the reduced Hessian is negative
+    x, _, _, st = run(make_solver(nlp, SolverOptions(tol=1e-10, backend="gauss-newton")), nlp, x0, np.zeros(0))
+    assert st.converged and st.extra["factorizations"] > st.iterations  # at least one inertia correction
+    z0 = x[0]
+    assert abs(z0 ** 3 - 2 * z0 + 0.5) < 1e-8 and 3 * z0 ** 2 > 2  # stationary, and a minimum
+    assert st.max_violation < 1e-12
+
+
+def test_step_option():
+    """``solver_options.gn_step``: ``sqp`` by default, the Gauss-Newton step one value away; the
+    SQP step takes IPOPT's Hessian setting, the Gauss-Newton step J^T J."""
+    from gnssmocap.estimator.spec import make_spec
+
+    assert SolverOptions().gn_step == "sqp"
+    with pytest.raises(InputError, match="gn_step"):
+        SolverOptions(gn_step="newton")
+    for sets, want in ((["solver_options.backend=gauss-newton"], "exact"),
+                       (["solver_options.backend=gauss-newton", "solver_options.gn_step=gauss-newton"], "gauss-newton"),
+                       (["solver_options.backend=gauss-newton", "solver_options.hessian=gauss-newton"], "gauss-newton")):
+        cfg = EstimatorConfig().with_overrides(sets)
+        spec = make_spec({"pelvis": "pelvis"}, "single", 3, cfg, False, None)
+        assert spec.hessian == want, sets
