@@ -340,6 +340,14 @@ class EstimatorConfig:
     #: a measurement, and the filter's pelvis covariance becomes overconfident (NEES ~9e4 against
     #: 8.5 without it on a correlated 25-s walk, markov model; white 1.2e4 against 89)
     filter_stance_height: bool = False
+    #: body calibration for the filter (s; 0 = off): the calibrating smoother over the first
+    #: ``filter_calibrate_s`` seconds estimates the segment lengths and mounts
+    #: (``calibrate.*`` as set, both when neither is), and the filter starts from its solution
+    #: at that time with them as its constants (``estimator.filter_calibration``). The output
+    #: before it is the smoother's: the causal output begins at ``filter_calibrate_s``. It must
+    #: include strides (the still phase alone does not observe the mounts) and be shorter than
+    #: the recording (docs/filter.md, "Calibration in the filter")
+    filter_calibrate_s: float = 0.0
     #: longest IMU dropout interpolated across (s); a longer one is refused (preprocessing)
     imu_max_gap_s: float = 0.1
     #: a foot sensor's gyro bias about "up" (its linearisation point and prior mean) is the mean
@@ -363,6 +371,8 @@ class EstimatorConfig:
         _choice("gnss_rule", self.gnss_rule, ("next", "exact"))
         if self.window < 1:
             raise InputError(f"window must be >= 1, got {self.window}")
+        if not (0 <= self.filter_calibrate_s < float("inf")):
+            raise InputError(f"filter_calibrate_s must be >= 0 s (0 = off), got {self.filter_calibrate_s}")
         if not (self.imu_max_gap_s > 0):
             raise InputError(f"imu_max_gap_s must be positive, got {self.imu_max_gap_s}")
         if not (0.5 <= self.rate_hz <= 100):

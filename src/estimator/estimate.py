@@ -196,10 +196,17 @@ def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=No
     if cfg.solver == "filter":
         from gnssmocap.estimator.filter import run_filter
 
-        if cfg.calibrate.any:
-            pre.log.append("calibration: the filter does not calibrate; it uses the prior lengths and mounts (docs/calibration.md)")
+        if cfg.filter_calibrate_s > 0:  # calibrated by a smoother over the first seconds
+            from gnssmocap.estimator.filter_calibration import run_calibrated_filter
 
-        est = run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress, t_start=t_start, codegen=codegen)
+            est = run_calibrated_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress,
+                                        t_start=t_start, codegen=codegen)
+        else:
+            if cfg.calibrate.any:
+                pre.log.append("calibration: the filter calibrates only with filter_calibrate_s > 0; it uses the prior "
+                               "lengths and mounts (docs/calibration.md)")
+            est = run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress,
+                             t_start=t_start, codegen=codegen)
     else:
         from gnssmocap.estimator.windowed import run_windowed, use_windows
 
@@ -241,7 +248,10 @@ def antenna_lever_arm(session, pre, spec, cfg) -> np.ndarray:
             f"fixes applied to {spec.antenna_sensor!r} without a lever arm"
         )
         return np.zeros(3)
-    return lever_arm_in_sensor(pre.mounts[spec.antenna_sensor], session.gnss.lever_arm_B_m)
+    # the prior mount: body calibration leaves the lever arm at it (docs/calibration.md), and a
+    # filter calibrated by a smoother keeps that smoother's lever arm (``pre.antenna_mount``)
+    mount = getattr(pre, "antenna_mount", None) or pre.mounts[spec.antenna_sensor]
+    return lever_arm_in_sensor(mount, session.gnss.lever_arm_B_m)
 
 
 def initial_priors(pre, spec, cfg, l_S) -> tuple[dict, np.ndarray]:

@@ -202,7 +202,12 @@ class StepClock:
         return {"steps": max(last - first, 0), "wall_ms": stats(self.wall), "cpu_ms": stats(self.cpu)}
 
 
-def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None) -> Estimate:
+def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None,
+               start=None) -> Estimate:
+    """The filter over the preprocessed session (module docstring). ``start``
+    (``filter_calibration.FilterStart``): the recursion begins at instant ``start.k`` from the
+    given window, arrival prior and covariance prior (the instants before it are reported as
+    given); None: from instant 0 with the initialisation priors."""
     import dataclasses
 
     from gnssmocap.estimator.initial_guess import initial_guess
@@ -311,7 +316,24 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             out[sn] = a
         return out if reps else None
 
-    for k in range(n_first - 1, K1):
+    k_begin = n_first - 1
+    if start is not None:  # the recursion begins at start.k (filter_calibration)
+        k_begin = int(start.k)
+        for sn in sensors:
+            for f in ("p", "v", "q", "bw"):
+                est[sn][f][:k_begin] = start.states[sn][f][:k_begin]
+            ba_out[sn] = np.asarray(start.ba[sn], float)
+            if sn in h_latest:
+                h_latest[sn][:k_begin] = start.states[sn]["p"][:k_begin, 2]
+        s_prev = int(start.window_start)
+        prev_layout = get(k_begin - s_prev, s_prev > 0)[0].layout
+        x_prev = prev_layout.pack(start.window)
+        arrival, run_prior = start.arrival, start.run_prior
+        rejected.update(start.rejected)
+        before = [k_ for k_ in gnss_at if k_ < k_begin and k_ not in rejected]
+        last_fix_k = max(before) if before else 0
+        latency[:k_begin] = np.nan
+    for k in range(k_begin, K1):
         t0 = time.perf_counter()
         clock.start(k)
         s = max(0, k - Lw)
@@ -464,8 +486,9 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         n_x=int(cache[next(iter(cache))][0].nlp.n_x),
         n_g=int(cache[next(iter(cache))][0].nlp.n_g),
         build_s=build_s,
-        extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad, "median_iterations": float(np.median(iters)),
-               "step_breakdown": clock.summary(Lw + 1, K1)},
+        extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad,
+               "median_iterations": float(np.median(iters[k_begin:])) if K1 > k_begin else float("nan"),
+               "step_breakdown": clock.summary(max(Lw + 1, k_begin), K1)},
     )
     if codegen is not None:
         stats.extra["codegen"] = {"built": cg_built, "problems": len(cache)}
