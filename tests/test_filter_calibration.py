@@ -64,8 +64,8 @@ def test_constants_are_the_calibrating_smoothers(walk, calibrated):
         assert abs(getattr(calibrated.dims, k) - getattr(dims0, k)) > 1e-4
     moved = 0
     for s, m in pre_T.mounts.items():  # the smoother's calibrated mounts (calibration.apply)
-        if s in fc["calibration"]["mounts"]:
-            np.testing.assert_allclose(fc["calibration"]["mounts"][s]["q_BS"], m.q_BS, atol=1e-9)
+        if s in calibrated.stats.extra["calibration"]["mounts"]:
+            np.testing.assert_allclose(calibrated.stats.extra["calibration"]["mounts"][s]["q_BS"], m.q_BS, atol=1e-9)
         seg = segs[s]
         # after T the segment output is the filter's sensor orientation with the calibrated mount
         k = len(calibrated.t_s) - 1
@@ -81,6 +81,16 @@ def test_constants_are_the_calibrating_smoothers(walk, calibrated):
     np.testing.assert_allclose(calibrated.sensors[pelvis].p_L[:k_T], smo.sensors[pelvis].p_L, atol=2e-3)
     assert np.all(np.isnan(calibrated.covariance["pelvis_heading_var_rad2"][:k_T]))
     assert np.all(np.isfinite(calibrated.covariance["pelvis_heading_var_rad2"][k_T:]))
+
+
+def test_result_file_carries_the_calibration(calibrated, tmp_path):
+    import h5py
+
+    api.save_result(calibrated, tmp_path / "r.h5")
+    with h5py.File(tmp_path / "r.h5", "r") as f:
+        assert f["body"].attrs["thigh_m"] == pytest.approx(calibrated.dims.thigh_m)
+        assert "posterior_sigma" in f["body"] and len(f["calibration/mounts"]) >= 3
+        assert "filter_calibration" in f["solver"].attrs["extra_json"]
 
 
 @pytest.mark.slow

@@ -33,8 +33,10 @@ G: the Jacobian of the equality constraints and of the inequalities active at th
 — the constrained Laplace approximation. Computed by an LDL^T factorisation of that
 quasi-definite matrix (``kkt_marginal``).
 
-The filter does not estimate them; it uses the prior's values (a previous smoother's result
-can be given as measured lengths and mounts of the session).
+The filter does not estimate them in its windows; with ``filter_calibrate_s = T`` a
+calibrating smoother over the first T seconds does, and the filter uses its values from T on
+(``filter_calibration``). Otherwise the filter uses the prior's values (a previous smoother's
+result can be given as measured lengths and mounts of the session).
 """
 
 from __future__ import annotations

@@ -88,7 +88,9 @@ class Calibrate:
     mounts: ``on``: each sensor-to-segment rotation is a constant unknown, the mount from the
         session or the N-pose calibration as its prior (``sigmas.mount_calibration_deg``).
         ``off`` (default): the mounts are constants (eq. 2.5 with e = 0).
-    The filter does not estimate them: it uses the prior's values (see the docs).
+    The filter does not estimate them in its windows: it uses the prior's values, or with
+    ``filter_calibrate_s > 0`` those of a calibrating smoother over the first seconds (with
+    both switches off, that smoother calibrates both; docs/filter.md).
     """
 
     lengths: str = "off"

@@ -25,8 +25,10 @@ Output: instants before K_T are the smoother's of step 2 (the causal output begi
 instant t < T is reported with up to T - t of look-ahead, the latency of the calibration);
 from K_T on, the filter's, which use data up to their own instant only. Their pelvis
 covariance is NaN before K_T (the filter's recursion starts there). The result's
-``stats.extra["filter_calibration"]`` reports the span, what was calibrated (lengths and
-mounts with their prior and posterior sigmas) and the time the calibration took at T.
+``stats.extra["filter_calibration"]`` reports the span, what was calibrated, the smoothers'
+status and iterations and the time the calibration took at T; ``stats.extra["calibration"]``
+the lengths and mounts with their prior and posterior sigmas, as a calibrated smoother's
+(written to the result's ``/body`` and ``/calibration/mounts``).
 """
 
 from __future__ import annotations
@@ -167,11 +169,12 @@ def run_calibrated_filter(session, pre, cfg, dims, set_name, sensor_segments, ch
     est = run_filter(session, pre_f, cfg, dims_c, set_name, sensor_segments, chain, progress=progress, t_start=t_start,
                      codegen=codegen, start=start)
     ok = est1.converged and est2.converged
+    if report:  # written like the smoother's (/body posterior sigmas, /calibration/mounts)
+        est.stats.extra["calibration"] = report
     est.stats.extra["filter_calibration"] = {
         "span_s": [float(pre.t_s[0]), float(pre.t_s[k_T - 1])],
         "instants": int(k_T),
         "calibrated": what,
-        "calibration": report,
         "smoother_status": [est1.stats.status, est2.stats.status],
         "smoother_iterations": [int(est1.stats.iterations), int(est2.stats.iterations)],
         "catch_up_s": float(catch_up),
