@@ -6,7 +6,8 @@
 Per simulated session (the realistic default subject, correlated default GNSS; 80 s walking by
 default) and per case: ``filter`` (the default filter), ``calN`` (the filter with
 ``filter_calibrate_s = N``), ``smoother`` (the default smoother, for reference),
-``smoother_cal`` (the smoother with ``calibrate.lengths/mounts = on``). Metrics: pelvis
+``smoother_cal`` (the smoother with ``calibrate.lengths/mounts = on``); a ``_markov`` suffix
+(``cal30_markov``) adds ``gnss.error_model = markov``. Metrics: pelvis
 horizontal RMSE over the whole session and over t >= 40 s (every case's causal part for
 N <= 40), pelvis heading RMSE, the raw fixes' horizontal RMSE against the true antenna, wall
 and CPU (process) time of the estimate, steps not converged, and the calibrated lengths' errors
@@ -68,6 +69,8 @@ def _metrics(est, s) -> dict:
 
 def _config(case: str):
     base = api.EstimatorConfig()
+    if case.endswith("_markov"):  # the Gauss-Markov GNSS error states (docs/gnss-error.md)
+        base, case = base.with_overrides(["gnss.error_model=markov"]), case[: -len("_markov")]
     if case == "filter":
         return base.replace(solver="filter")
     if case.startswith("cal"):
