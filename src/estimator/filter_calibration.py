@@ -96,7 +96,6 @@ def run_calibrated_filter(session, pre, cfg, dims, set_name, sensor_segments, ch
                           codegen=None):
     """The filter with ``filter_calibrate_s`` (module docstring); the same Estimate as
     ``filter.run_filter``."""
-    from gnssmocap.estimator.calibration import CALIBRATED_LENGTHS  # noqa: F401 (documentation)
     from gnssmocap.estimator.elimination import StepLinearization
     from gnssmocap.estimator.estimate import run_smoother
     from gnssmocap.estimator.filter import run_filter
