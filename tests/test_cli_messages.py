@@ -52,6 +52,12 @@ def test_filter_summary_has_its_own_totals_and_no_nan():
     assert "functions n/a" in estimate_summary(est, "r.h5")
 
 
+def test_calibrated_filter_summary_says_the_calibrations_share_of_the_build():
+    extra = {"steps": 81, "median_iterations": 2.0, "filter_calibration": {"catch_up_s": 6.25}}
+    line = estimate_summary(SimpleNamespace(solver="filter", t_s=np.zeros(81), stats=_stats(build_s=7.5, extra=extra)), "r.h5")
+    assert "(build 7.5 s of which calibration 6.2 s," in line
+
+
 def test_smoother_summary_says_iterations_and_cost():
     line = estimate_summary(SimpleNamespace(solver="smoother", t_s=np.zeros(5), stats=_stats()), "r.h5")
     assert line.startswith("smoother: Solve_Succeeded after 12 iterations") and "cost 65.6" in line

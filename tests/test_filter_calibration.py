@@ -37,6 +37,15 @@ def test_config_validation(walk):
     assert EstimatorConfig().filter_calibrate_s == 0.0  # off by default
 
 
+def test_an_exported_solver_is_refused(walk):
+    """An exported filter solver carries the filter's stages only, not the calibrating smoother's."""
+    from gnssmocap.estimator.export import ExportedSolver
+
+    with pytest.raises(InputError, match="exported filter solver does not carry"):
+        api.estimate(walk, EstimatorConfig(solver="filter", filter_calibrate_s=T_CAL),
+                     codegen=object.__new__(ExportedSolver))
+
+
 def test_constants_are_the_calibrating_smoothers(walk, calibrated):
     """The filter's lengths and mounts are those of the calibrating smoother over [0, T], solved
     here on its own, and its output after T uses them."""

@@ -63,7 +63,10 @@ def estimate_summary(est, output: str) -> str:
     evaluations / linear algebra summed over the steps.
     """
     st = est.stats
-    times = (f"{_num(st.wall_s, '.1f', ' s')} (build {_num(st.build_s, '.1f', ' s')}, "
+    cal = (st.extra or {}).get("filter_calibration")
+    # the filter with filter_calibrate_s: its build includes the calibrating smoothers
+    of_which = f" of which calibration {_num(cal.get('catch_up_s'), '.1f', ' s')}" if cal else ""
+    times = (f"{_num(st.wall_s, '.1f', ' s')} (build {_num(st.build_s, '.1f', ' s')}{of_which}, "
              f"functions {_num(st.t_function_s, '.1f', ' s')}, "
              f"linear algebra {_num(st.t_linear_algebra_s, '.1f', ' s')})")  # fmt: skip
     viol = f"max constraint violation {_num(st.max_violation, '.2e')}"

@@ -198,7 +198,12 @@ def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=No
         from gnssmocap.estimator.filter import run_filter
 
         if cfg.filter_calibrate_s > 0:  # calibrated by a smoother over the first seconds
+            from gnssmocap.estimator.export import ExportedSolver
             from gnssmocap.estimator.filter_calibration import run_calibrated_filter
+
+            if isinstance(codegen, ExportedSolver):
+                raise InputError("filter_calibrate_s needs the calibrating smoother's stages, which an exported filter "
+                                 "solver does not carry: set filter_calibrate_s = 0 or estimate without --solver-dir")
 
             est = run_calibrated_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress,
                                         t_start=t_start, codegen=codegen)
