@@ -1,6 +1,8 @@
-"""The initial guess helpers: the GNSS track smoother and the yaw/shift fit of the foot track."""
+"""The initial guess helpers: the GNSS track smoother, the yaw/shift fit of the foot track and
+the inertial refinement of the tracks (positions and velocities from the IMU increments)."""
 
 import numpy as np
+import pytest
 
 from gnssmocap.estimator.initial_guess import _fit_yaw_shift, smooth_track
 
@@ -29,3 +31,82 @@ def test_fit_yaw_shift_recovers_a_rigid_motion():
     # a short track is only shifted, never rotated on noise
     y0, _ = _fit_yaw_shift(a[:3] * 0.01, b[:3])
     assert y0 == 0.0
+
+
+def _strapdown_case(n=300, T=0.1, seed=2):
+    """A random smooth motion and its exact (noise-free) increments in a rotating sensor frame."""
+    from gnssmocap.estimator.initial_guess import strapdown_positions
+    from gnssmocap.models.rotations import quat_exp, quat_mul, quat_normalize
+
+    rng = np.random.default_rng(seed)
+    q = np.empty((n, 4))
+    q[0] = [1.0, 0.0, 0.0, 0.0]
+    for k in range(n - 1):
+        q[k + 1] = quat_normalize(quat_mul(q[k], quat_exp(rng.normal(scale=0.05, size=3))))
+    dv = np.cumsum(rng.normal(scale=0.02, size=(n - 1, 3)), axis=0) * 0.1
+    dp = rng.normal(scale=0.002, size=(n - 1, 3))
+    p, v = strapdown_positions(q, dv, dp, T, np.array([1.0, 2.0, 0.5]), np.array([0.3, -0.1, 0.0]))
+    return q, dv, dp, T, p, v
+
+
+def test_inertial_track_recovers_the_motion_its_increments_describe():
+    from gnssmocap.estimator.initial_guess import inertial_track
+
+    q, dv, dp, T, p, v = _strapdown_case()
+    rng = np.random.default_rng(3)
+    # anchored to a track off by 0.3 m (white): the increments pull positions and velocities back
+    anchor = p + rng.normal(scale=0.3, size=p.shape)
+    pe, ve = inertial_track(q, dv, dp, T, anchor, 0.5, 5e-4, 5e-3)
+    assert np.sqrt(np.mean((pe - p) ** 2)) < 0.05
+    assert np.sqrt(np.mean((ve - v) ** 2)) < 0.01
+    # finite differences of the noisy anchor are off by metres per second
+    assert np.sqrt(np.mean((np.gradient(anchor, T, axis=0) - v) ** 2)) > 1.0
+    # positions held (anchor sigma 0): exactly the anchor, and the velocities those positions imply
+    ph, vh = inertial_track(q, dv, dp, T, p, 0.0, 5e-4, 5e-3)
+    assert np.array_equal(ph, p) and np.allclose(vh, v, atol=1e-9)
+
+
+def test_inertial_track_honours_zero_velocity():
+    from gnssmocap.estimator.initial_guess import inertial_track
+
+    q, dv, dp, T, p, v = _strapdown_case(n=100)
+    zupt = np.zeros(len(p), dtype=bool)
+    zupt[40:60] = True
+    _, ve = inertial_track(q, dv, dp, T, p, 0.5, 5e-4, 5e-3, zupt=zupt, sig_zupt=1e-4)
+    _, vf = inertial_track(q, dv, dp, T, p, 0.5, 5e-4, 5e-3)
+    assert np.abs(ve[zupt]).max() < 0.5 * np.abs(vf[zupt]).max()
+
+
+@pytest.mark.slow
+def test_inertial_guess_is_feasible_and_explains_the_increments():
+    """On a simulated walk (realistic subject): the inertial guess keeps the joint constraints
+    (its chain is placed by forward kinematics) and its dynamics cost is a small fraction of
+    the kinematic guess' (finite-difference velocities)."""
+    from gnssmocap import api
+    from gnssmocap.estimator.estimate import antenna_lever_arm, initial_priors, preprocess_config, resolve_sensor_set
+    from gnssmocap.estimator.initial_guess import initial_guess
+    from gnssmocap.estimator.preprocess import preprocess
+    from gnssmocap.estimator.problem import Problem, make_spec, stance_height_pairs
+    from gnssmocap.models.body import BodyDimensions
+    from gnssmocap.sim import SimConfig, simulate
+
+    s = simulate(SimConfig(scenario="walking", seed=4, still_s=3.0, duration_s=8.0))
+    cfg = api.EstimatorConfig()
+    set_name, seg, chain = resolve_sensor_set(s, cfg.sensor_set)
+    pre = preprocess(s, preprocess_config(cfg, seg))
+    feet = tuple(n for n, g in seg.items() if g.startswith("foot"))
+    spec = make_spec(seg, chain, len(pre.t_s), cfg, True, s.gnss.antenna_segment, height_pairs=stance_height_pairs(pre, feet))
+    prob = Problem(spec)
+    l_S = antenna_lever_arm(s, pre, spec, cfg)
+    prob.set_lever_arm(l_S)
+    dims = BodyDimensions.from_height(s.subject.height_m, s.subject.segment_lengths_m or None)
+    priors, p0 = initial_priors(pre, spec, cfg, l_S)
+    p = prob.parameters(pre, cfg, dims, init_prior=priors)
+    cost, viol = {}, {}
+    for inertial in (False, True):
+        x0 = initial_guess(pre, spec, prob.layout, dims, p0, l_S, True, inertial=inertial, sigmas=cfg.sigmas.for_step(pre.T_s))
+        cost[inertial] = prob.nlp.cost_by_term(x0, p)["dynamics"]
+        g = np.asarray(prob.nlp.g_fun(x0, p)).ravel()
+        viol[inertial] = float(np.max(np.maximum(prob.nlp.lbg - g, g - prob.nlp.ubg), initial=0.0))
+    assert viol[True] < 1e-9 and viol[False] < 1e-9
+    assert cost[True] < 0.05 * cost[False], cost

@@ -250,6 +250,11 @@ class SolverOptions:
     #: find the zero-velocity outliers, and the robust pass or, when there are none, a pass at
     #: ``tol`` from it finishes the solve. 0: the first pass at ``tol`` (docs/solver.md)
     first_pass_tol: float = 0.0
+    #: the smoother's initial guess: ``kinematic`` (strapdown orientations, the root on the
+    #: GNSS / zero-velocity track, the chain by forward kinematics, finite-difference velocities)
+    #: or ``inertial`` (those tracks then made consistent with each sensor's IMU increments,
+    #: ``initial_guess.inertial_track``; docs/solver.md)
+    initial_guess: str = "inertial"
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -264,6 +269,7 @@ class SolverOptions:
         _choice("solver_options.linear_solver", self.linear_solver, LINEAR_SOLVERS)
         if not (self.neg_curv_test_tol >= 0):
             raise InputError(f"solver_options.neg_curv_test_tol must be >= 0, got {self.neg_curv_test_tol}")
+        _choice("solver_options.initial_guess", self.initial_guess, ("kinematic", "inertial"))
         if not (self.first_pass_tol >= 0):
             raise InputError(f"solver_options.first_pass_tol must be >= 0 (0: off), got {self.first_pass_tol}")
         if self.mumps_mem_percent < 1:

@@ -337,6 +337,11 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     # graduated robust GNSS (``robust.gnss_graduated``): least squares first, the loss from its solution
     gnss_loss_final = spec.gnss_loss
     gnss_graduated = cfg.robust.gnss_graduated and spec.gnss_loss != "none" and spec.terms.gnss_position and has_gnss
+    if gnss_graduated and hasattr(codegen, "manifest"):
+        # an exported solver carries the stages of its configuration's problem only (the robust
+        # GNSS stage, not the least-squares one): one pass with the robust loss, as without graduation
+        gnss_graduated = False
+        pre.log.append("GNSS: robust.gnss_graduated skipped: the exported solver has the robust GNSS stage only")
     if gnss_graduated:
         spec = replace(spec, gnss_loss="none")
     problem, cg_report = prepare_problem(spec, codegen)
@@ -352,7 +357,8 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
 
     p = parameters(problem)
     use_gnss = spec.terms.gnss_position and has_gnss
-    x0 = initial_guess(pre, spec, problem.layout, dims, p_root0, l_S, use_gnss)
+    x0 = initial_guess(pre, spec, problem.layout, dims, p_root0, l_S, use_gnss,
+                       inertial=cfg.solver_options.initial_guess == "inertial", sigmas=cfg.sigmas.for_step(pre.T_s))
     if spec.calibrated:
         from gnssmocap.estimator import calibration
 

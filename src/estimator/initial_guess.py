@@ -7,11 +7,24 @@ arm); otherwise a zero-velocity-aided strapdown of the feet (contacts on) or a p
 The other sensors are placed by forward kinematics along the chain from the root, so the guess
 satisfies the joint constraints up to the orientation drift. Velocities are central differences
 of the positions; biases start at their linearisation points.
+
+With ``inertial=True`` (``solver_options.initial_guess = "inertial"``) each sensor's positions
+and velocities are then made consistent with its IMU increments: a linear least-squares smoother
+per sensor (orientations held, biases at their linearisation points) fits the dynamics residuals
+of eq. 2.4a-b at the problem's own sigmas and, for a foot with contacts on, zero velocity in
+stance: the root's positions and velocities anchored to its kinematic track (``ANCHOR_ROOT_M``),
+then the chain by forward kinematics from the refined root, each child's positions held there
+(``ANCHOR_CHAIN_M = 0``: the joint constraints stay satisfied) and its velocities fitted. The
+finite-difference velocities were what the IMU increments did not explain (80 s walk: initial
+cost 1.2e8, 1.7e5 with this guess, optimum 7.4e4).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from gnssmocap.estimator.metrics import interp_rows
 from gnssmocap.models.body import JOINTS, BodyDimensions
@@ -20,6 +33,16 @@ from gnssmocap.models.rotations import quat_conj, quat_exp, quat_mul, quat_norma
 
 #: forward-kinematics order (parents before children)
 _FK_ORDER = ("hip_l", "knee_l", "ankle_l", "hip_r", "knee_r", "ankle_r")
+
+#: anchor sigma (m) of the inertial refinement for the root sensor: its kinematic track is the
+#: smoothed GNSS track (metres of correlated error) or the mean of the feet's zero-velocity
+#: tracks (a pelvis sways ~0.1-0.3 m about it), so the IMU shapes it below a few seconds
+ANCHOR_ROOT_M = 0.5
+#: anchor sigma (m) for a sensor placed by forward kinematics; 0: its positions are held and
+#: only its velocities fitted, so the guess keeps the joint constraints. Measured on the 80 s
+#: walk (docs/solver.md): 0.01 m (joint gaps up to 3 cm at the start) took 21 first-pass
+#: iterations and 0.03 m worse on a 30 s walk; holding them, 17 (kinematic guess: 27)
+ANCHOR_CHAIN_M = 0.0
 
 
 def propagate_orientation(q0: np.ndarray, dq: np.ndarray) -> np.ndarray:
@@ -46,6 +69,65 @@ def strapdown_positions(
         if zupt is not None and zupt[k + 1]:
             v[k + 1] = 0.0
     return p, v
+
+
+def inertial_track(
+    q: np.ndarray, dv: np.ndarray, dp: np.ndarray, T: float, anchor: np.ndarray, sig_anchor: float,
+    sig_p: float, sig_v: float, zupt: np.ndarray | None = None, sig_zupt: float = 0.02,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (n, 3) in L consistent with one sensor's IMU increments.
+
+    Linear least squares over p_k, v_k (orientations ``q`` = q_LS held, biases at their
+    linearisation points) of the dynamics residuals of eq. 2.4a-b in L,
+        (p_{k+1} - p_k - T v_k - R_k dp_k - T^2/2 g_L) / sig_p,  (v_{k+1} - v_k - R_k dv_k - T g_L) / sig_v,
+    plus (p_k - anchor_k) / sig_anchor at every instant and v_k / sig_zupt where ``zupt``;
+    ``sig_anchor = 0`` holds p at the anchor and fits v alone.
+    The sigmas are isotropic, so the three axes share one sparse normal matrix (unknowns ordered
+    p_0, v_0, p_1, v_1, ...: bandwidth 2). dp, dv: (n-1, 3) in S at t_k; T (s).
+    """
+    n = len(anchor)
+    if n < 2:
+        return np.array(anchor, dtype=float), np.zeros((n, 3))
+    R = quat_to_matrix(q[:-1])
+    cp = np.einsum("kij,kj->ki", R, dp) + 0.5 * T * T * GRAVITY_L  # p_{k+1} - p_k - T v_k = cp_k
+    cv = np.einsum("kij,kj->ki", R, dv) + T * GRAVITY_L  # v_{k+1} - v_k = cv_k
+    m = n - 1
+    k = np.arange(m)
+    if sig_anchor == 0.0:  # positions held at the anchor: the velocities alone
+        p = np.asarray(anchor, dtype=float)
+        rows = [k, m + k, m + k]
+        cols = [k, k + 1, k]
+        vals = [np.full(m, -T / sig_p), np.full(m, 1.0 / sig_v), np.full(m, -1.0 / sig_v)]
+        rhs = [(cp - (p[1:] - p[:-1])) / sig_p, cv / sig_v]
+        if zupt is not None and np.any(zupt):
+            kz = np.flatnonzero(zupt)
+            rows.append(2 * m + np.arange(len(kz)))
+            cols.append(kz)
+            vals.append(np.full(len(kz), 1.0 / sig_zupt))
+            rhs.append(np.zeros((len(kz), 3)))
+        b = np.vstack(rhs)
+        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(len(b), n))
+        return p, spla.splu((A.T @ A).tocsc()).solve(np.asarray(A.T @ b))
+    ip, iv = 2 * k, 2 * k + 1
+    # rows: m position steps, m velocity steps, n anchors, zero-velocity instants
+    rows = [np.repeat(k, 3), np.repeat(m + k, 2)]
+    cols = [np.column_stack([ip + 2, ip, iv]).ravel(), np.column_stack([iv + 2, iv]).ravel()]
+    vals = [np.tile([1.0 / sig_p, -1.0 / sig_p, -T / sig_p], m), np.tile([1.0 / sig_v, -1.0 / sig_v], m)]
+    rhs = [cp / sig_p, cv / sig_v]
+    rows.append(2 * m + np.arange(n))
+    cols.append(2 * np.arange(n))
+    vals.append(np.full(n, 1.0 / sig_anchor))
+    rhs.append(np.asarray(anchor, dtype=float) / sig_anchor)
+    if zupt is not None and np.any(zupt):
+        kz = np.flatnonzero(zupt)
+        rows.append(2 * m + n + np.arange(len(kz)))
+        cols.append(2 * kz + 1)
+        vals.append(np.full(len(kz), 1.0 / sig_zupt))
+        rhs.append(np.zeros((len(kz), 3)))
+    b = np.vstack(rhs)
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(len(b), 2 * n))
+    u = spla.splu((A.T @ A).tocsc()).solve(np.asarray(A.T @ b))
+    return u[0::2], u[1::2]
 
 
 def _fit_yaw_shift(a: np.ndarray, b: np.ndarray, min_extent_m: float = 5.0) -> tuple[float, np.ndarray]:
@@ -102,8 +184,13 @@ def initial_guess(
     l_S: np.ndarray,
     use_gnss: bool,
     k0: int = 0,
+    inertial: bool = False,
+    sigmas=None,
 ) -> np.ndarray:
-    """The decision vector x0 for instants k0 .. k0 + n_inst - 1 (see module docstring)."""
+    """The decision vector x0 for instants k0 .. k0 + n_inst - 1 (see module docstring).
+
+    ``inertial``: refine the tracks with the IMU increments (module docstring); ``sigmas`` (the
+    ``StepSigmas`` of the problem: ``dyn_p_m``, ``dyn_v_mps``, ``zero_velocity_mps``) then required."""
     n = spec.n_inst
     ks = np.arange(k0, k0 + n)
     T = pre.T_s
@@ -173,6 +260,15 @@ def initial_guess(
     if root not in pos:
         inc = pre.increments[root]
         pos[root], _ = strapdown_positions(q[root], inc.dv[ks[:-1]], inc.dp[ks[:-1]], T, p_root0, np.zeros(3))
+    def refine(s: str, anchor: np.ndarray, sig_anchor: float) -> tuple[np.ndarray, np.ndarray]:
+        inc = pre.increments[s]
+        zupt = pre.stance[s][ks] if (spec.terms.contacts and s in spec.feet and s in pre.stance) else None
+        return inertial_track(q[s], inc.dv[ks[:-1]], inc.dp[ks[:-1]], T, anchor, sig_anchor, sigmas.dyn_p_m,
+                              sigmas.dyn_v_mps, zupt, sigmas.zero_velocity_mps)
+
+    vel: dict[str, np.ndarray] = {}
+    if inertial and n > 1:
+        pos[root], vel[root] = refine(root, pos[root], ANCHOR_ROOT_M)
     # --- the other sensors -----------------------------------------------------------------
     chain_pos = fk(pos[root], np.arange(n))
     for s in sensors:
@@ -185,10 +281,14 @@ def initial_guess(
             p0 = pos[root][0]
             pos[s], _ = strapdown_positions(q[s], inc.dv[ks[:-1]], inc.dp[ks[:-1]], T, p0, np.zeros(3),
                                             pre.stance.get(s, None)[ks] if s in pre.stance else None)
+    if inertial and n > 1:
+        for s in sensors:
+            if s != root:
+                pos[s], vel[s] = refine(s, pos[s], ANCHOR_CHAIN_M if s in chain_pos else ANCHOR_ROOT_M)
     states = {}
     for s in sensors:
         p = pos[s]
-        v = np.gradient(p, T, axis=0) if n > 1 else np.zeros((1, 3))
+        v = vel[s] if s in vel else (np.gradient(p, T, axis=0) if n > 1 else np.zeros((1, 3)))
         inc = pre.increments[s]
         states[s] = {
             "p": p,
