@@ -110,3 +110,17 @@ def test_inertial_guess_is_feasible_and_explains_the_increments():
         viol[inertial] = float(np.max(np.maximum(prob.nlp.lbg - g, g - prob.nlp.ubg), initial=0.0))
     assert viol[True] < 1e-9 and viol[False] < 1e-9
     assert cost[True] < 0.05 * cost[False], cost
+
+
+def test_propagate_orientation_is_the_chain_of_hamilton_products():
+    from gnssmocap.estimator.initial_guess import propagate_orientation
+    from gnssmocap.models.rotations import quat_exp, quat_mul, quat_normalize
+
+    rng = np.random.default_rng(4)
+    dq = quat_exp(rng.normal(scale=0.1, size=(50, 3)))
+    q0 = quat_normalize(rng.normal(size=4))
+    q = [quat_normalize(q0)]
+    for d in dq:
+        q.append(quat_mul(q[-1], d))
+    assert np.allclose(propagate_orientation(q0, dq), quat_normalize(np.array(q)), atol=1e-14)
+    assert propagate_orientation(q0, dq[:0]).shape == (1, 4)

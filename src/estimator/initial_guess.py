@@ -47,11 +47,13 @@ ANCHOR_CHAIN_M = 0.0
 
 def propagate_orientation(q0: np.ndarray, dq: np.ndarray) -> np.ndarray:
     """q_{k+1} = q_k ⊗ dq_k for all k (n = len(dq) + 1 quaternions)."""
-    q = np.empty((len(dq) + 1, 4))
-    q[0] = quat_normalize(q0)
-    for k in range(len(dq)):
-        q[k + 1] = quat_mul(q[k], dq[k])
-    return quat_normalize(q)
+    out = [quat_normalize(q0).tolist()]
+    pw, px, py, pz = out[0]
+    for qw, qx, qy, qz in np.asarray(dq, dtype=float).tolist():  # the Hamilton product of quat_mul, on floats
+        pw, px, py, pz = (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                          pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+        out.append([pw, px, py, pz])
+    return quat_normalize(np.array(out))
 
 
 def strapdown_positions(
