@@ -135,3 +135,19 @@ def test_estimate_refuses_a_calibration_switch_the_export_lacks(calibrated_expor
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "calibrate.mounts" in err[0] and "export again" in err[0]
     assert not (tmp_path / "r.h5").exists()
+
+
+@pytest.mark.slow
+def test_exported_solver_skips_the_graduated_gnss_pass(calibrated_export):
+    """The library has the robust GNSS stage only: with ``robust.gnss_graduated`` the exported
+    solver solves with the robust loss from the start (and says so) instead of refusing, and
+    gets what it gets without the graduation."""
+    spath, out = calibrated_export
+    sol = ExportedSolver.open(out)
+    session = api.load_session(spath)
+    grad = api.estimate(session, sol.config.with_overrides(["robust.gnss_graduated=true"]), codegen=sol)
+    plain = api.estimate(session, sol.config, codegen=sol)
+    assert grad.converged and plain.converged
+    assert any("robust.gnss_graduated skipped" in m for m in grad.log)
+    assert not any("robust.gnss_graduated" in m for m in plain.log)
+    _same(grad, plain, tol=1e-12)
