@@ -124,3 +124,13 @@ def test_propagate_orientation_is_the_chain_of_hamilton_products():
         q.append(quat_mul(q[-1], d))
     assert np.allclose(propagate_orientation(q0, dq), quat_normalize(np.array(q)), atol=1e-14)
     assert propagate_orientation(q0, dq[:0]).shape == (1, 4)
+
+
+def test_initial_guess_option_is_validated():
+    from gnssmocap.errors import InputError
+    from gnssmocap.estimator.config import EstimatorConfig, SolverOptions
+
+    assert SolverOptions().initial_guess == "inertial"
+    assert EstimatorConfig().with_overrides(["solver_options.initial_guess=kinematic"]).solver_options.initial_guess == "kinematic"
+    with pytest.raises(InputError, match="initial_guess"):
+        SolverOptions(initial_guess="fk")
