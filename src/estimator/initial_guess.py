@@ -193,6 +193,8 @@ def initial_guess(
 
     ``inertial``: refine the tracks with the IMU increments (module docstring); ``sigmas`` (the
     ``StepSigmas`` of the problem: ``dyn_p_m``, ``dyn_v_mps``, ``zero_velocity_mps``) then required."""
+    if inertial and sigmas is None:
+        raise ValueError("initial_guess(inertial=True) needs the problem's StepSigmas")
     n = spec.n_inst
     ks = np.arange(k0, k0 + n)
     T = pre.T_s
@@ -262,6 +264,7 @@ def initial_guess(
     if root not in pos:
         inc = pre.increments[root]
         pos[root], _ = strapdown_positions(q[root], inc.dv[ks[:-1]], inc.dp[ks[:-1]], T, p_root0, np.zeros(3))
+
     def refine(s: str, anchor: np.ndarray, sig_anchor: float) -> tuple[np.ndarray, np.ndarray]:
         inc = pre.increments[s]
         zupt = pre.stance[s][ks] if (spec.terms.contacts and s in spec.feet and s in pre.stance) else None
