@@ -169,8 +169,9 @@ class Robust:
     #: the smoother's GNSS loss graduated like the zero-velocity one: a least-squares pass first,
     #: the loss from its solution (docs/solver.md: the biking sessions' long Newton steps along
     #: the track's weakly held global modes; seeds 0-9: biking 492 -> 213 iterations in all, the
-    #: worst 166 -> 46, walking unchanged, the same optima). Off by default until an exported
-    #: solver, the Gauss-Newton backend and a stiff joint penalty work with it (docs/solver.md)
+    #: worst 166 -> 46, walking unchanged, the same optima). Off by default until the
+    #: Gauss-Newton backend and a stiff joint penalty work with it (docs/solver.md); an exported
+    #: solver (robust GNSS stage only) skips it
     gnss_graduated: bool = False
 
     def __post_init__(self) -> None:
@@ -271,6 +272,11 @@ class SolverOptions:
     #: find the zero-velocity outliers, and the robust pass or, when there are none, a pass at
     #: ``tol`` from it finishes the solve. 0: the first pass at ``tol`` (docs/solver.md)
     first_pass_tol: float = 0.0
+    #: the smoother's initial guess: ``kinematic`` (strapdown orientations, the root on the
+    #: GNSS / zero-velocity track, the chain by forward kinematics, finite-difference velocities)
+    #: or ``inertial`` (those tracks then made consistent with each sensor's IMU increments,
+    #: ``initial_guess.inertial_track``; docs/solver.md)
+    initial_guess: str = "inertial"
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -286,6 +292,7 @@ class SolverOptions:
         _choice("solver_options.linear_solver", self.linear_solver, LINEAR_SOLVERS)
         if not (self.neg_curv_test_tol >= 0):
             raise InputError(f"solver_options.neg_curv_test_tol must be >= 0, got {self.neg_curv_test_tol}")
+        _choice("solver_options.initial_guess", self.initial_guess, ("kinematic", "inertial"))
         if not (self.first_pass_tol >= 0):
             raise InputError(f"solver_options.first_pass_tol must be >= 0 (0: off), got {self.first_pass_tol}")
         if self.mumps_mem_percent < 1:
