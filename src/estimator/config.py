@@ -169,9 +169,9 @@ class Robust:
     #: the smoother's GNSS loss graduated like the zero-velocity one: a least-squares pass first,
     #: the loss from its solution (docs/solver.md: the biking sessions' long Newton steps along
     #: the track's weakly held global modes; seeds 0-9: biking 492 -> 213 iterations in all, the
-    #: worst 166 -> 46, walking unchanged, the same optima). Off by default until the
-    #: Gauss-Newton backend and a stiff joint penalty work with it (docs/solver.md); an exported
-    #: solver (robust GNSS stage only) skips it
+    #: worst 166 -> 46, walking unchanged, the same optima). Off by default until a stiff joint
+    #: penalty works with it and the walks are re-measured with the inertial initial guess
+    #: (docs/solver.md); an exported solver (robust GNSS stage only) skips it
     gnss_graduated: bool = False
 
     def __post_init__(self) -> None:
