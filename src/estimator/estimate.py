@@ -353,7 +353,9 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     # graduated robust GNSS (``robust.gnss_graduated``): least squares first, the loss from its solution
     gnss_loss_final = spec.gnss_loss
     gnss_graduated = cfg.robust.gnss_graduated and spec.gnss_loss != "none" and spec.terms.gnss_position and has_gnss
-    if gnss_graduated and hasattr(codegen, "manifest"):
+    from gnssmocap.estimator.export import ExportedSolver
+
+    if gnss_graduated and isinstance(codegen, ExportedSolver):
         # an exported solver carries the stages of its configuration's problem only (the robust
         # GNSS stage, not the least-squares one): one pass with the robust loss, as without graduation
         gnss_graduated = False

@@ -486,9 +486,10 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
             given_flags = np.asarray(contacts.in_contact[key], bool)
             stance[n] = samples_to_instants(contacts.t_s, given_flags, t_s)
             stance_source[n] = "given"
-            # each IMU sample takes the given flag of the last contact sample at or before it
-            j = np.clip(np.searchsorted(np.asarray(contacts.t_s, float), t_n + 1e-9, side="right") - 1, 0, len(given_flags) - 1)
-            sample_flags[n] = given_flags[j]
+            if cfg.stance_samples:  # each IMU sample takes the given flag of the last contact sample at or before it
+                j = np.clip(np.searchsorted(np.asarray(contacts.t_s, float), t_n + 1e-9, side="right") - 1, 0,
+                            len(given_flags) - 1)
+                sample_flags[n] = given_flags[j]
         else:
             stance[n] = detect_stance(s, t_s, cfg.stance, offsets[n])
             stance_source[n] = "detected"
