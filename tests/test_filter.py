@@ -16,17 +16,27 @@ def short(tmp_path_factory):
     return api.load_session(path)
 
 
+@pytest.fixture(scope="module")
+def shorter(tmp_path_factory):
+    """7 s (3 s still, then walking: the simulator's shortest walk). A window as long as the
+    recording makes every filter step a smoother of up to the whole recording, so the test's
+    cost grows with the square of the duration."""
+    path = tmp_path_factory.mktemp("f7") / "walk7.h5"
+    api.save_session(simulate(SimConfig(ideal_subject=True, scenario="walking", seed=7, still_s=3.0, duration_s=7.0)), path)
+    return api.load_session(path)
+
+
 @pytest.mark.slow
-def test_window_as_long_as_the_recording_reproduces_the_smoother(short):
+def test_window_as_long_as_the_recording_reproduces_the_smoother(shorter):
     # both converged tightly (with the robust terms' IRLS Hessian the default tolerance leaves
     # ~1e-4 m between two solutions of the same problem)
     # the stance-height prior is the one term whose filter form differs by design (against the
     # filter's earlier estimate of the previous stance, docs/foot-terms.md): off in both
     base = api.EstimatorConfig().with_terms(stance_height="off")
-    sm = api.estimate(short, base.replace(solver_options=api.SolverOptions(tol=1e-10, acceptable_tol=1e-10)))
+    sm = api.estimate(shorter, base.replace(solver_options=api.SolverOptions(tol=1e-10, acceptable_tol=1e-10)))
     K = len(sm.t_s)
     cfg = base.replace(solver="filter", window=K - 1, filter_max_iter=200, filter_tol=1e-8)
-    fi = api.estimate(short, cfg)
+    fi = api.estimate(shorter, cfg)
     assert fi.solver == "filter" and fi.converged
     # the last window is the whole recording: its last state is the smoother's last state
     for seg in ("pelvis", "foot_l", "lower_leg_r"):
