@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from gnssmocap import api
+from gnssmocap.estimator.metrics import walk_legs
 from gnssmocap.estimator.stance import StanceConfig, detect_stance_samples, stance_agreement
 from gnssmocap.io.datasets.voisard import read_voisard_trial
 from gnssmocap.io.imu_import import ImportOptions, import_imu
@@ -110,10 +111,12 @@ def xio_drift(stream: ImuStream, segment: str = "foot_r", overrides: list[str] =
     }
 
 
-def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON) -> dict | str:
+def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON, tracks: bool = False) -> dict | str:
     """gaitmap's RtsKalman with ``level_walking`` on and off on each of these streams, in its
     own environment: ``{key: {"on": run, "off": run}}``, or a one-line reason when the peer is
-    unavailable (no environment, or the peer failed)."""
+    unavailable (no environment, or the peer failed). With ``tracks`` each run also carries its
+    track at the stream's samples: ``p`` (N, 3) m (gaitmap's world frame, z up; its state after
+    each sample, the initial state dropped) and ``zupt`` (N,) bool (gaitmap's own detector)."""
     if not Path(python).is_file():
         return f"unavailable: no {Path(python).relative_to(ROOT) if Path(python).is_relative_to(ROOT) else python} (bash benchmarks/peers/setup_gaitmap.sh)"
     with tempfile.TemporaryDirectory() as tmp:
@@ -122,15 +125,24 @@ def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON) -> dict | str:
             paths[key] = str(Path(tmp) / f"stream{i}.npz")
             np.savez(paths[key], t_s=st.t_s, acc_S=st.acc_S, gyr_S=st.gyr_S)
         out = Path(tmp) / "gaitmap.json"
-        proc = subprocess.run([str(python), str(GAITMAP_PEER), *paths.values(), "-o", str(out)],
-                              capture_output=True, text=True)
+        proc = subprocess.run([str(python), str(GAITMAP_PEER), *paths.values(), "-o", str(out)]
+                              + (["--trajectory", tmp] if tracks else []), capture_output=True, text=True)
         if proc.returncode != 0 or not out.is_file():
             last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
             return f"unavailable: gaitmap_peer.py exited {proc.returncode}: {last[:200]}"
         res = json.loads(out.read_text())
-    by_path = {}
-    for r in res["runs"]:
-        by_path.setdefault(r["stream"], {})["on" if r["level_walking"] else "off"] = {**r, "peer": res["peer"]}
+        by_path = {}
+        for r in res["runs"]:
+            lv = "on" if r["level_walking"] else "off"
+            run = {**r, "peer": res["peer"]}
+            if tracks:
+                n = len(streams[next(k for k, v in paths.items() if v == r["stream"])].t_s)
+                with np.load(Path(tmp) / f"{Path(r['stream']).stem}_{lv}.npz") as d:
+                    run["p"] = d["p"][1:n + 1] if len(d["p"]) == n + 1 else d["p"][:n]
+                    run["zupt"] = np.zeros(n, bool)
+                    for a, b in d["zupt"]:
+                        run["zupt"][int(a):int(b)] = True
+            by_path.setdefault(r["stream"], {})[lv] = run
     return {key: by_path[p] for key, p in paths.items()}
 
 
@@ -172,19 +184,64 @@ def xio(data: Path, models: tuple[str, ...] | None = None) -> list[dict]:
 
 
 def leg_distances(est, trial) -> dict:
-    """Horizontal displacement (m) of each segment over the two legs of the trip."""
-    t = est.t_s
-    k = lambda ts: int(np.argmin(np.abs(t - ts)))  # noqa: E731
-    (a, d), (b, c) = trial.trial_s, trial.uturn_s
-    out = {}
-    for seg in ("pelvis", "foot_l", "foot_r"):
-        p = est.segments[seg].p_L
-        out[seg] = {
-            "out_m": float(np.linalg.norm(p[k(b), :2] - p[k(a), :2])),
-            "back_m": float(np.linalg.norm(p[k(d), :2] - p[k(c), :2])),
-            "start_to_end_m": float(np.linalg.norm(p[k(d), :2] - p[k(a), :2])),
-        }
+    """Horizontal displacement (m) of each segment over the two legs of the trip
+    (``metrics.walk_legs``), and the mean of the two feet's."""
+    out = {seg: walk_legs(est.t_s, est.segments[seg].p_L, trial.trial_s, trial.uturn_s) for seg in ("pelvis", "foot_l", "foot_r")}
+    out["feet_mean"] = {k: 0.5 * (out["foot_l"][k] + out["foot_r"][k]) for k in ("out_m", "back_m")}
     return out
+
+
+#: the trial's four boundaries, as ``GaitTrial`` fields and positions
+BOUNDARIES = (("trial start", "trial_s", 0), ("U-turn start", "uturn_s", 0), ("U-turn end", "uturn_s", 1), ("trial end", "trial_s", 1))
+
+
+def boundary_phases(trial) -> dict:
+    """Where each foot is in its gait cycle at each annotated boundary, from the annotations
+    alone (no estimator): ``{boundary: {foot: "stance" | "swing NN %"}}``, the share of that
+    swing (toe-off -> heel strike) done at the boundary. A foot in swing at a boundary has
+    walked part of a step that its leg counts and the other foot's does not."""
+    out = {}
+    for name, field, i in BOUNDARIES:
+        t = getattr(trial, field)[i]
+        out[name] = {}
+        for foot in ("foot_l", "foot_r"):
+            sw = trial.swings_s[foot]
+            inside = np.flatnonzero((sw[:, 0] < t) & (sw[:, 1] > t))
+            out[name][foot] = (f"swing {100 * (t - sw[inside[0], 0]) / (sw[inside[0], 1] - sw[inside[0], 0]):.0f} %"
+                               if inside.size else "stance")
+    return out
+
+
+def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON) -> list[dict] | str:
+    """gaitmap's RtsKalman on each Awinda foot stream (one process for all: numba compiles
+    once), with ``level_walking`` on and off: per trial and foot the legs of its track
+    (``metrics.walk_legs``) and the stance coverage of its own ZUPT detector at the samples
+    (``stance_agreement``), the figures ``ipol`` gives for ours."""
+    folder = data / "ipol_gait_voisard2023"
+    trials = {js.stem: read_voisard_trial(folder, js.stem)
+              for js in sorted(folder.glob("*.json"), key=lambda p: [int(x) for x in p.stem.split("-")])}
+    peer = gaitmap_runs({(n, f): tr.session.imus[f] for n, tr in trials.items() for f in ("foot_l", "foot_r")}, python, tracks=True)
+    if isinstance(peer, str):
+        return peer
+    rows = []
+    for name, tr in trials.items():
+        row = {"trial": name, "peer": peer[(name, "foot_l")]["on"]["peer"], "boundaries": boundary_phases(tr)}
+        for lv in ("on", "off"):
+            legs = {}
+            for foot in ("foot_l", "foot_r"):
+                t = tr.session.imus[foot].t_s
+                g = peer[(name, foot)][lv]
+                legs[foot] = walk_legs(t, g["p"], tr.trial_s, tr.uturn_s)
+                row.setdefault(foot, {})["samples"] = stance_agreement(t, g["zupt"], tr.swings_s[foot], tr.trial_s).to_dict()
+            legs["feet_mean"] = {k: 0.5 * (legs["foot_l"][k] + legs["foot_r"][k]) for k in ("out_m", "back_m")}
+            row[f"legs_{lv}"] = legs
+        rows.append(row)
+        L = row["legs_off"]
+        print(f"ipol {name} [gaitmap]: foot_l {L['foot_l']['out_m']:.2f} / {L['foot_l']['back_m']:.2f} m, foot_r "
+              f"{L['foot_r']['out_m']:.2f} / {L['foot_r']['back_m']:.2f} m; "
+              + ", ".join(f"{f} {row[f]['samples']['stances_with_zupt']}/{row[f]['samples']['stances']}" for f in ("foot_l", "foot_r")),
+              flush=True)
+    return rows
 
 
 def ipol(data: Path, models: tuple[str, ...] = ("default", "none of the foot terms")) -> list[dict]:
@@ -243,6 +300,74 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f} %"
 
 
+LEG_BAND_M = (9.7, 10.3)  # the issue's target: every leg within 10 +- 0.3 m
+
+
+def _legs_outside(legs: dict, keys=("pelvis", "foot_l", "foot_r")) -> list[str]:
+    return [f"{k} {d} {legs[k][f'{d}_m']:.2f}" for k in keys if k in legs for d in ("out", "back")
+            if not LEG_BAND_M[0] <= legs[k][f"{d}_m"] <= LEG_BAND_M[1]]
+
+
+def awinda_side_by_side(ours_rows: list[dict], peer) -> list[str]:
+    """Markdown: ours (default model) and gaitmap on the same Awinda trials, same run."""
+    L = ["## Xsens trials side by side with gaitmap's RtsKalman (same streams, same run)", ""]
+    if isinstance(peer, str):
+        return L + [f"gaitmap: {peer}", ""]
+    ours = {r["trial"]: r for r in ours_rows if r.get("model", "default") == "default"}
+    L += ["Stances with a zero-velocity update / flags inside an annotated swing, per foot: ours at the 10 Hz instants "
+          "(what the estimator applies) and at the IMU samples (our detector), gaitmap at the samples (its own "
+          "detector: gyro norm below 34 deg/s over 0.05 s windows).", "",
+          "| trial | foot | ours, instants | ours, samples | gaitmap, samples | ratio of stances ours (instants) / gaitmap |",
+          "|---|---|---|---|---|---|"]
+    cov = lambda a: (f"{a['stances_with_zupt']}/{a['stances']} ({_pct(a['share_stances_with_zupt'])}) / "  # noqa: E731
+                     f"{a['flagged_in_swing']}/{a['flagged']} ({_pct(a['share_flagged_in_swing'])})")
+    for g in peer:
+        o = ours.get(g["trial"])
+        for f in ("foot_l", "foot_r"):
+            gs = g[f]["samples"]
+            if o:
+                oi = o[f]["instants"]
+                ratio = f"{oi['stances_with_zupt'] / gs['stances_with_zupt']:.2f}" if gs["stances_with_zupt"] else "-"
+                L.append(f"| {g['trial']} | {f} | {cov(oi)} | {cov(o[f]['samples'])} | {cov(gs)} | {ratio} |")
+            else:
+                L.append(f"| {g['trial']} | {f} | - | - | {cov(gs)} | - |")
+    L += ["", "Legs (horizontal displacement, m; out = trial start -> U-turn start, back = U-turn end -> trial end; "
+          "nominal 10 m each); feet mean = the mean of the two feet's legs. gaitmap's legs are horizontal, so "
+          "`level_walking` moves them only through the coupled states; its vertical is the foot's height change "
+          "over the trial (0 by construction with level_walking on).", "",
+          "| trial | leg | ours pelvis | ours foot_l | ours foot_r | ours feet mean | ours foot_l - foot_r | gaitmap (off) foot_l | foot_r | feet mean | foot_l - foot_r | gaitmap (on) foot_l / foot_r |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for g in peer:
+        o = ours.get(g["trial"], {}).get("legs")
+        for d in ("out", "back"):
+            k = f"{d}_m"
+            gf, gn = g["legs_off"], g["legs_on"]
+            oc = (f"{o['pelvis'][k]:.2f} | {o['foot_l'][k]:.2f} | {o['foot_r'][k]:.2f} | {o['feet_mean'][k]:.2f} | "
+                  f"{o['foot_l'][k] - o['foot_r'][k]:+.2f}") if o else "- | - | - | - | -"
+            L.append(f"| {g['trial']} | {d} | {oc} | {gf['foot_l'][k]:.2f} | {gf['foot_r'][k]:.2f} | {gf['feet_mean'][k]:.2f} | "
+                     f"{gf['foot_l'][k] - gf['foot_r'][k]:+.2f} | {gn['foot_l'][k]:.2f} / {gn['foot_r'][k]:.2f} |")
+    L += ["", "Vertical: each foot's height change from the trial start to its end (m; a level floor gives 0).", "",
+          "| trial | ours foot_l | ours foot_r | gaitmap (off) foot_l | foot_r |", "|---|---|---|---|---|"]
+    for g in peer:
+        o = ours.get(g["trial"], {}).get("legs")
+        oc = f"{o['foot_l']['start_to_end_v_m']:+.3f} | {o['foot_r']['start_to_end_v_m']:+.3f}" if o and "start_to_end_v_m" in o["foot_l"] else "- | -"
+        L.append(f"| {g['trial']} | {oc} | {g['legs_off']['foot_l']['start_to_end_v_m']:+.3f} | {g['legs_off']['foot_r']['start_to_end_v_m']:+.3f} |")
+    L += ["", f"Legs outside {LEG_BAND_M[0]:g}-{LEG_BAND_M[1]:g} m:", "",
+          "| trial | ours (pelvis, feet) | ours, feet mean | gaitmap off (feet) | gaitmap off, feet mean |", "|---|---|---|---|---|"]
+    for g in peer:
+        o = ours.get(g["trial"], {}).get("legs")
+        L.append(f"| {g['trial']} | {', '.join(_legs_outside(o)) or 'none' if o else '-'} | "
+                 f"{', '.join(_legs_outside(o, ('feet_mean',))) or 'none' if o else '-'} | "
+                 f"{', '.join(_legs_outside(g['legs_off'])) or 'none'} | {', '.join(_legs_outside(g['legs_off'], ('feet_mean',))) or 'none'} |")
+    L += ["", "Where each foot is at the annotated boundaries (from the annotations alone): in stance, or the share "
+          "of its swing done.", "", "| trial | " + " | ".join(n for n, _, _ in BOUNDARIES) + " |", "|---|---|---|---|---|"]
+    for g in peer:
+        b = g["boundaries"]
+        L.append(f"| {g['trial']} | " + " | ".join(f"l {b[n]['foot_l']}, r {b[n]['foot_r']}" for n, _, _ in BOUNDARIES) + " |")
+    L.append("")
+    return L
+
+
 def markdown(res: dict) -> str:
     L = ["# Real recordings and the stance detector while biking", "", "`python benchmarks/real.py` (figures below).", ""]
     if res.get("xio"):
@@ -295,6 +420,8 @@ def markdown(res: dict) -> str:
                      + " | ".join(f"{g[s]['out_m']:.2f} / {g[s]['back_m']:.2f}" for s in ("pelvis", "foot_l", "foot_r"))
                      + f" | {g['pelvis']['start_to_end_m']:.2f} | {r['converged']} | {r['wall_s']:.1f} |")
         L.append("")
+    if res.get("ipol_gaitmap") is not None:
+        L += awinda_side_by_side(res.get("ipol") or [], res["ipol_gaitmap"])
     if res.get("bike"):
         b = res["bike"]
         L += [f"## Stance while biking (simulated, {b['duration_s']:.0f} s, seed 0): flags while the bike moves faster than {b['moving_above_mps']} m/s", "",
@@ -313,6 +440,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out")
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--skip-bike", action="store_true")
+    ap.add_argument("--skip-xio", action="store_true", help="only the Xsens trials (and the bike unless --skip-bike)")
     ap.add_argument("--models", default=None,
                     help="semicolon-separated FOOT_VARIANTS to run besides the default (x-io) and on the Xsens trials "
                          "(default: all on x-io; default, the default before them and none of the foot terms on the trials)")
@@ -324,7 +452,9 @@ def main() -> int:
     warnings.simplefilter("ignore")
     res: dict = {"stance_config": StanceConfig().__dict__}
     if args.data.is_dir():
-        res["xio"] = xio(args.data, models)
+        if not args.skip_xio:
+            res["xio"] = xio(args.data, models)
+        res["ipol_gaitmap"] = ipol_peer(args.data)
         res["ipol"] = ipol(args.data, models=("default", "both (the default before them)", "none of the foot terms")
                            if models is None else ("default",) + tuple(m for m in models if m != "default"))
     else:

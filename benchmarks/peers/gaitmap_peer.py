@@ -9,6 +9,7 @@ displacement (``p[-1] - p[0]``, m, gaitmap's world frame: z up) and the share of
 a ZUPT. Several streams in one process share numba's compilation (~30 s).
 
     benchmarks/peers/.venv-gaitmap/bin/python benchmarks/peers/gaitmap_peer.py a.npz [b.npz ...] -o out.json [--trajectory DIR]
+        [--zupt-threshold-dps 34]
 
 gaitmap 2.6 ``RtsKalman`` defaults (error state: position, velocity, orientation; no sensor
 biases; ZUPT variance 1e-7, velocity error variance 1e6, orientation error variance 0.1;
@@ -33,6 +34,8 @@ def main() -> int:
     ap.add_argument("-o", "--output", required=True)
     ap.add_argument("--level-walking", choices=("on", "off", "both"), default="both")
     ap.add_argument("--still-s", type=float, default=0.5, help="initial still period for the gravity alignment (s)")
+    ap.add_argument("--zupt-threshold-dps", type=float, default=34.0,
+                    help="NormZuptDetector's inactive_signal_threshold (deg/s; gaitmap's RtsKalman default 34)")
     ap.add_argument("--trajectory", metavar="DIR", help="also write each run's track to DIR/<stream>_<on|off>.npz "
                     "(p (N,3) m, q_xyzw (N+1,4) sensor-to-world, zupt (M,2) sample ranges)")
     args = ap.parse_args()
@@ -43,6 +46,7 @@ def main() -> int:
     from gaitmap.trajectory_reconstruction import RtsKalman
     from gaitmap.utils.consts import SF_ACC, SF_GYR
     from gaitmap.utils.rotations import get_gravity_rotation
+    from gaitmap.zupt_detection import NormZuptDetector
 
     runs = []
     for path in args.streams:
@@ -54,7 +58,10 @@ def main() -> int:
         q0 = get_gravity_rotation(acc[:n0].mean(axis=0))
         for level in {"on": (True,), "off": (False,), "both": (True, False)}[args.level_walking]:
             t0 = time.perf_counter()
-            kf = RtsKalman(initial_orientation=q0, level_walking=level).estimate(data, sampling_rate_hz=rate)
+            # the detector RtsKalman uses by default, with its threshold as given
+            det = NormZuptDetector(sensor="gyr", window_length_s=0.05, window_overlap=0.5, metric="maximum",
+                                   inactive_signal_threshold=args.zupt_threshold_dps)
+            kf = RtsKalman(initial_orientation=q0, level_walking=level, zupt_detector=det).estimate(data, sampling_rate_hz=rate)
             wall = time.perf_counter() - t0
             p = kf.position_.to_numpy()
             zupt = np.zeros(len(t), dtype=bool)
@@ -77,7 +84,7 @@ def main() -> int:
                 "zupt_share": float(zupt.mean()),
                 "wall_s": wall,
             })
-    out = {"peer": f"gaitmap {md.version('gaitmap')} RtsKalman", "runs": runs}
+    out = {"peer": f"gaitmap {md.version('gaitmap')} RtsKalman", "zupt_threshold_dps": args.zupt_threshold_dps, "runs": runs}
     with open(args.output, "w") as f:
         json.dump(out, f, indent=1)
     return 0

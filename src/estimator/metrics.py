@@ -206,6 +206,31 @@ def compute_metrics(result, session=None) -> dict:
     return _clean(out)
 
 
+def walk_legs(t_s: np.ndarray, p_L: np.ndarray, trial_s: tuple[float, float], uturn_s: tuple[float, float]) -> dict:
+    """The legs of an out-and-back walk (the Voisard et al. protocol: 10 m, U-turn, 10 m back).
+
+    ``p_L`` (N, 3) positions (m, z up; any level frame) at times ``t_s`` (N,) (s); ``trial_s``
+    = (start, end) of the annotated trial, ``uturn_s`` = (start, end) of the U-turn, on the same
+    clock. Each boundary is read at the nearest time of ``t_s``. Returns
+    ``out_m`` = horizontal displacement from the trial start to the U-turn start, ``back_m`` =
+    from the U-turn end to the trial end, ``start_to_end_m`` = from the trial start to its end
+    (horizontal norms), and ``start_to_end_v_m`` = the vertical displacement from the trial
+    start to its end (0 on a level floor).
+    """
+    t = np.asarray(t_s, float)
+    p = np.asarray(p_L, float)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] != t.shape[0]:
+        raise ValueError(f"positions {p.shape} do not match times {t.shape}")
+    k = lambda ts: int(np.argmin(np.abs(t - ts)))  # noqa: E731
+    (a, d), (b, c) = trial_s, uturn_s
+    return {
+        "out_m": float(np.linalg.norm(p[k(b), :2] - p[k(a), :2])),
+        "back_m": float(np.linalg.norm(p[k(d), :2] - p[k(c), :2])),
+        "start_to_end_m": float(np.linalg.norm(p[k(d), :2] - p[k(a), :2])),
+        "start_to_end_v_m": float(p[k(d), 2] - p[k(a), 2]),
+    }
+
+
 def _clean(d: dict) -> dict:
     """NaN -> None so that the JSON says null."""
     for k, v in list(d.items()):
