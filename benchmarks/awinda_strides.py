@@ -110,7 +110,7 @@ def main() -> int:
                 print(f"  {leg}: ours {o.sum():.2f} m over {len(o)} strides; updates {u}")
             print("    ours (m): " + " ".join(f"{x:.3f}" for x in o))
     L = rec["legs"]
-    print(f"legs: " + " ".join(f"{s} {L[s]['out_m']:.2f}/{L[s]['back_m']:.2f}" for s in ("pelvis", "foot_l", "foot_r"))
+    print("legs: " + " ".join(f"{s} {L[s]['out_m']:.2f}/{L[s]['back_m']:.2f}" for s in ("pelvis", "foot_l", "foot_r"))
           + f" | converged {est.converged} | {wall:.0f} s")
     OUT.parent.mkdir(parents=True, exist_ok=True)
     with OUT.open("a") as f:

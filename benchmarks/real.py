@@ -1,6 +1,6 @@
 """Figures on the real recordings and the stance detector while biking.
 
-    python benchmarks/real.py [--out benchmarks/out] [--data ../shared/data/real/imu] [--skip-bike]
+    python benchmarks/real.py [--out benchmarks/out] [--data ../shared/data/real/imu] [--skip-bike] [--skip-xio]
                               [--models "NAME;NAME..."]   # only these FOOT_VARIANTS besides the default
 
 Writes ``real.json`` and ``real.md`` into the output directory:
@@ -23,7 +23,11 @@ Writes ``real.json`` and ``real.md`` into the output directory:
   estimator applies) and, with the zero velocity at every stance sample on, at the samples that
   term uses (runs down to ``stance.sample_min_stance_s``); the walked distance of each leg of the trip (horizontal displacement
   of pelvis and feet from the trial start to the U-turn start, and from the U-turn end to the
-  trial end); with the default model and with none of the foot terms;
+  trial end); with the default model and with none of the foot terms; and gaitmap's RtsKalman
+  on each foot stream of the same trials in the same run (its own ZUPT detector, ``level_walking``
+  on and off): the same legs (``metrics.walk_legs``) and stance coverage for its track, our
+  legs of pelvis, feet and the feet's mean beside it, and where each foot is in its gait cycle
+  at the four annotated boundaries (from the annotations alone: the reference question);
 - the simulated bike ride (``gnssmocap simulate --scenario biking``, seed 0, 240 s): stance
   flagged while the bike moves faster than 0.05 m/s (outside the true stops), per foot.
 One detector default (``StanceConfig()``) throughout; nothing is tuned per recording.
@@ -89,6 +93,8 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     "stance samples on": ['terms.stance_samples="penalty"'],
     "stance samples on, uncovered intervals only": ['terms.stance_samples="penalty"', 'terms.stance_samples_where="uncovered"'],
     "stance samples on, stance-height prior off": ['terms.stance_samples="penalty"', 'terms.stance_height="off"'],
+    # the most zero velocity on a rolling foot: both of the above (every 10-1 stance gets one)
+    "rolling-foot detector and stance samples on": ["stance.rolling_gyr_radps=1.0", 'terms.stance_samples="penalty"'],
 }
 
 
@@ -111,12 +117,13 @@ def xio_drift(stream: ImuStream, segment: str = "foot_r", overrides: list[str] =
     }
 
 
-def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON, tracks: bool = False) -> dict | str:
+def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON, tracks: bool = False, zupt_threshold_dps: float | None = None) -> dict | str:
     """gaitmap's RtsKalman with ``level_walking`` on and off on each of these streams, in its
     own environment: ``{key: {"on": run, "off": run}}``, or a one-line reason when the peer is
     unavailable (no environment, or the peer failed). With ``tracks`` each run also carries its
     track at the stream's samples: ``p`` (N, 3) m (gaitmap's world frame, z up; its state after
-    each sample, the initial state dropped) and ``zupt`` (N,) bool (gaitmap's own detector)."""
+    each sample, the initial state dropped) and ``zupt`` (N,) bool (gaitmap's own detector).
+    ``zupt_threshold_dps``: its detector's threshold (default: gaitmap's, 34 deg/s)."""
     if not Path(python).is_file():
         return f"unavailable: no {Path(python).relative_to(ROOT) if Path(python).is_relative_to(ROOT) else python} (bash benchmarks/peers/setup_gaitmap.sh)"
     with tempfile.TemporaryDirectory() as tmp:
@@ -126,7 +133,9 @@ def gaitmap_runs(streams: dict, python: Path = GAITMAP_PYTHON, tracks: bool = Fa
             np.savez(paths[key], t_s=st.t_s, acc_S=st.acc_S, gyr_S=st.gyr_S)
         out = Path(tmp) / "gaitmap.json"
         proc = subprocess.run([str(python), str(GAITMAP_PEER), *paths.values(), "-o", str(out)]
-                              + (["--trajectory", tmp] if tracks else []), capture_output=True, text=True)
+                              + (["--trajectory", tmp] if tracks else [])
+                              + ([] if zupt_threshold_dps is None else ["--zupt-threshold-dps", str(zupt_threshold_dps)]),
+                              capture_output=True, text=True)
         if proc.returncode != 0 or not out.is_file():
             last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
             return f"unavailable: gaitmap_peer.py exited {proc.returncode}: {last[:200]}"
@@ -212,20 +221,29 @@ def boundary_phases(trial) -> dict:
     return out
 
 
-def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON) -> list[dict] | str:
+#: gaitmap's ZUPT threshold besides its default (34 deg/s): 1 rad/s, what our rolling-foot
+#: detector uses (``stance.rolling_gyr_radps``); on the fast walker (10-1) it gives the peer an
+#: update in nearly every stance
+PEER_ROLLING_DPS = float(np.rad2deg(1.0))
+
+
+def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON, zupt_threshold_dps: float | None = None) -> list[dict] | str:
     """gaitmap's RtsKalman on each Awinda foot stream (one process for all: numba compiles
     once), with ``level_walking`` on and off: per trial and foot the legs of its track
     (``metrics.walk_legs``) and the stance coverage of its own ZUPT detector at the samples
-    (``stance_agreement``), the figures ``ipol`` gives for ours."""
+    (``stance_agreement``), the figures ``ipol`` gives for ours. ``zupt_threshold_dps``: its
+    detector's threshold (default gaitmap's 34 deg/s)."""
     folder = data / "ipol_gait_voisard2023"
     trials = {js.stem: read_voisard_trial(folder, js.stem)
               for js in sorted(folder.glob("*.json"), key=lambda p: [int(x) for x in p.stem.split("-")])}
-    peer = gaitmap_runs({(n, f): tr.session.imus[f] for n, tr in trials.items() for f in ("foot_l", "foot_r")}, python, tracks=True)
+    peer = gaitmap_runs({(n, f): tr.session.imus[f] for n, tr in trials.items() for f in ("foot_l", "foot_r")}, python, tracks=True,
+                        zupt_threshold_dps=zupt_threshold_dps)
     if isinstance(peer, str):
         return peer
     rows = []
     for name, tr in trials.items():
-        row = {"trial": name, "peer": peer[(name, "foot_l")]["on"]["peer"], "boundaries": boundary_phases(tr)}
+        row = {"trial": name, "peer": peer[(name, "foot_l")]["on"]["peer"], "boundaries": boundary_phases(tr),
+               "zupt_threshold_dps": 34.0 if zupt_threshold_dps is None else zupt_threshold_dps}
         for lv in ("on", "off"):
             legs = {}
             for foot in ("foot_l", "foot_r"):
@@ -237,7 +255,7 @@ def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON) -> list[dict] | str:
             row[f"legs_{lv}"] = legs
         rows.append(row)
         L = row["legs_off"]
-        print(f"ipol {name} [gaitmap]: foot_l {L['foot_l']['out_m']:.2f} / {L['foot_l']['back_m']:.2f} m, foot_r "
+        print(f"ipol {name} [gaitmap, {row['zupt_threshold_dps']:.0f} deg/s]: foot_l {L['foot_l']['out_m']:.2f} / {L['foot_l']['back_m']:.2f} m, foot_r "
               f"{L['foot_r']['out_m']:.2f} / {L['foot_r']['back_m']:.2f} m; "
               + ", ".join(f"{f} {row[f]['samples']['stances_with_zupt']}/{row[f]['samples']['stances']}" for f in ("foot_l", "foot_r")),
               flush=True)
@@ -308,8 +326,10 @@ def _legs_outside(legs: dict, keys=("pelvis", "foot_l", "foot_r")) -> list[str]:
             if not LEG_BAND_M[0] <= legs[k][f"{d}_m"] <= LEG_BAND_M[1]]
 
 
-def awinda_side_by_side(ours_rows: list[dict], peer) -> list[str]:
-    """Markdown: ours (default model) and gaitmap on the same Awinda trials, same run."""
+def awinda_side_by_side(ours_rows: list[dict], peer, peer_rolling=None) -> list[str]:
+    """Markdown: ours (default model) and gaitmap on the same Awinda trials, same run; then
+    every model of ours that ran and gaitmap at both detector thresholds (``peer_rolling``:
+    the runs of ``ipol_peer(zupt_threshold_dps=PEER_ROLLING_DPS)``), feet only."""
     L = ["## Xsens trials side by side with gaitmap's RtsKalman (same streams, same run)", ""]
     if isinstance(peer, str):
         return L + [f"gaitmap: {peer}", ""]
@@ -364,6 +384,30 @@ def awinda_side_by_side(ours_rows: list[dict], peer) -> list[str]:
     for g in peer:
         b = g["boundaries"]
         L.append(f"| {g['trial']} | " + " | ".join(f"l {b[n]['foot_l']}, r {b[n]['foot_r']}" for n, _, _ in BOUNDARIES) + " |")
+    L.append("")
+    L += ["Every model of ours in this run and gaitmap (level_walking off) at its default detector threshold and at "
+          f"{PEER_ROLLING_DPS:.0f} deg/s (1 rad/s): stances with an update (ours at the instants, gaitmap at the samples) "
+          "and flags in swings, per foot; the feet's legs out / back (m) and their mean; legs outside "
+          f"{LEG_BAND_M[0]:g}-{LEG_BAND_M[1]:g} m among the four feet's legs.", "",
+          "| trial | estimator | foot_l stances / in swing | foot_r stances / in swing | foot_l out / back | foot_r out / back | feet mean out / back | feet legs outside |",
+          "|---|---|---|---|---|---|---|---|"]
+    c2 = lambda a: f"{a['stances_with_zupt']}/{a['stances']} / {a['flagged_in_swing']}"  # noqa: E731
+    lg = lambda d: f"{d['out_m']:.2f} / {d['back_m']:.2f}"  # noqa: E731
+    peers = [(f"gaitmap {g0.get('zupt_threshold_dps', 34.0):.0f} deg/s", {g["trial"]: g for g in gs})
+             for gs in (peer, peer_rolling) if gs and not isinstance(gs, str) for g0 in gs[:1]]
+    for g in peer:
+        name = g["trial"]
+        for r in ours_rows:
+            if r["trial"] == name:
+                o = r["legs"]
+                L.append(f"| {name} | ours [{r.get('model', 'default')}] | {c2(r['foot_l']['instants'])} | {c2(r['foot_r']['instants'])} | "
+                         f"{lg(o['foot_l'])} | {lg(o['foot_r'])} | {lg(o['feet_mean'])} | {len(_legs_outside(o, ('foot_l', 'foot_r')))} |")
+        for label, by in peers:
+            if name in by:
+                q = by[name]
+                o = q["legs_off"]
+                L.append(f"| {name} | {label} | {c2(q['foot_l']['samples'])} | {c2(q['foot_r']['samples'])} | "
+                         f"{lg(o['foot_l'])} | {lg(o['foot_r'])} | {lg(o['feet_mean'])} | {len(_legs_outside(o, ('foot_l', 'foot_r')))} |")
     L.append("")
     return L
 
@@ -421,7 +465,7 @@ def markdown(res: dict) -> str:
                      + f" | {g['pelvis']['start_to_end_m']:.2f} | {r['converged']} | {r['wall_s']:.1f} |")
         L.append("")
     if res.get("ipol_gaitmap") is not None:
-        L += awinda_side_by_side(res.get("ipol") or [], res["ipol_gaitmap"])
+        L += awinda_side_by_side(res.get("ipol") or [], res["ipol_gaitmap"], res.get("ipol_gaitmap_rolling"))
     if res.get("bike"):
         b = res["bike"]
         L += [f"## Stance while biking (simulated, {b['duration_s']:.0f} s, seed 0): flags while the bike moves faster than {b['moving_above_mps']} m/s", "",
@@ -455,6 +499,7 @@ def main() -> int:
         if not args.skip_xio:
             res["xio"] = xio(args.data, models)
         res["ipol_gaitmap"] = ipol_peer(args.data)
+        res["ipol_gaitmap_rolling"] = ipol_peer(args.data, zupt_threshold_dps=PEER_ROLLING_DPS)
         res["ipol"] = ipol(args.data, models=("default", "both (the default before them)", "none of the foot terms")
                            if models is None else ("default",) + tuple(m for m in models if m != "default"))
     else:

@@ -73,7 +73,7 @@ def run(label: str, which: str, overrides: list[str]) -> None:
                                                    trial.swings_s[f], trial.trial_s).to_dict(),
                        "instants": stance_agreement(est.t_s, est.stance[f], trial.swings_s[f], trial.trial_s).to_dict()}
                    for f in ("foot_l", "foot_r")}
-            errs = [abs(legs[s][k] - 10.0) for s in legs for k in ("out_m", "back_m")]
+            errs = [abs(legs[s][k] - 10.0) for s in ("pelvis", "foot_l", "foot_r") for k in ("out_m", "back_m")]
             rec = {"label": label, "rec": tr, "ov": overrides, "legs": legs, "cov": cov, "converged": bool(est.converged),
                    "max_leg_err": max(errs), "n_out": int(sum(e > 0.3 for e in errs)), "mean_leg_err": float(np.mean(errs))}
             out.write(json.dumps(rec) + "\n")

@@ -4,7 +4,6 @@ for the peer's interpreter, so no gaitmap environment is needed)."""
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from types import SimpleNamespace
