@@ -192,11 +192,15 @@ def xio(data: Path, models: tuple[str, ...] | None = None) -> list[dict]:
     return rows
 
 
+#: the legs averaged over the two feet (``metrics.walk_legs`` keys)
+FEET_MEAN_KEYS = ("out_m", "back_m", "to_turn_m", "from_turn_m")
+
+
 def leg_distances(est, trial) -> dict:
     """Horizontal displacement (m) of each segment over the two legs of the trip
     (``metrics.walk_legs``), and the mean of the two feet's."""
     out = {seg: walk_legs(est.t_s, est.segments[seg].p_L, trial.trial_s, trial.uturn_s) for seg in ("pelvis", "foot_l", "foot_r")}
-    out["feet_mean"] = {k: 0.5 * (out["foot_l"][k] + out["foot_r"][k]) for k in ("out_m", "back_m")}
+    out["feet_mean"] = {k: 0.5 * (out["foot_l"][k] + out["foot_r"][k]) for k in FEET_MEAN_KEYS}
     return out
 
 
@@ -251,7 +255,7 @@ def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON, zupt_threshold_dps: flo
                 g = peer[(name, foot)][lv]
                 legs[foot] = walk_legs(t, g["p"], tr.trial_s, tr.uturn_s)
                 row.setdefault(foot, {})["samples"] = stance_agreement(t, g["zupt"], tr.swings_s[foot], tr.trial_s).to_dict()
-            legs["feet_mean"] = {k: 0.5 * (legs["foot_l"][k] + legs["foot_r"][k]) for k in ("out_m", "back_m")}
+            legs["feet_mean"] = {k: 0.5 * (legs["foot_l"][k] + legs["foot_r"][k]) for k in FEET_MEAN_KEYS}
             row[f"legs_{lv}"] = legs
         rows.append(row)
         L = row["legs_off"]
@@ -408,6 +412,22 @@ def awinda_side_by_side(ours_rows: list[dict], peer, peer_rolling=None) -> list[
                 o = q["legs_off"]
                 L.append(f"| {name} | {label} | {c2(q['foot_l']['samples'])} | {c2(q['foot_r']['samples'])} | "
                          f"{lg(o['foot_l'])} | {lg(o['foot_r'])} | {lg(o['feet_mean'])} | {len(_legs_outside(o, ('foot_l', 'foot_r')))} |")
+    L += ["", "Without the U-turn's annotation: the trial start to the turning point (where the foot is farthest "
+          "from the start) / the turning point to the trial end (m), per foot and their mean, and each foot's "
+          "horizontal distance from its start at the trial end (the protocol walks back to the start).", "",
+          "| trial | estimator | foot_l | foot_r | feet mean | start to end foot_l / foot_r |", "|---|---|---|---|---|---|"]
+    tt = lambda d: f"{d['to_turn_m']:.2f} / {d['from_turn_m']:.2f}"  # noqa: E731
+    se = lambda o: f"{o['foot_l']['start_to_end_m']:.2f} / {o['foot_r']['start_to_end_m']:.2f}"  # noqa: E731
+    for g in peer:
+        name = g["trial"]
+        for r in ours_rows:
+            if r["trial"] == name and "to_turn_m" in r["legs"]["foot_l"]:
+                o = r["legs"]
+                L.append(f"| {name} | ours [{r.get('model', 'default')}] | {tt(o['foot_l'])} | {tt(o['foot_r'])} | {tt(o['feet_mean'])} | {se(o)} |")
+        for label, by in peers:
+            if name in by and "to_turn_m" in by[name]["legs_off"]["foot_l"]:
+                o = by[name]["legs_off"]
+                L.append(f"| {name} | {label} | {tt(o['foot_l'])} | {tt(o['foot_r'])} | {tt(o['feet_mean'])} | {se(o)} |")
     L.append("")
     return L
 

@@ -78,3 +78,31 @@ def test_pelvis_feet_walked_distances_without_gnss(trials):
     for foot in ("foot_l", "foot_r"):
         ag = stance_agreement(t, est.stance[foot], tr.swings_s[foot], tr.trial_s)
         assert ag.share_stances_with_zupt == 1.0 and ag.share_flagged_in_swing <= 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["1-1", "2-1"])
+def test_feet_mean_legs_within_the_band(trials, name):
+    """Read on the mean of the two feet (the gait phase at the U-turn boundaries cancels there
+    to first order; docs/real-recordings.md, "How good is the 10-m reference?"), both legs of
+    the two trials whose every stance gets an update are within 10 +- 0.3 m (measured: 1-1 9.73 /
+    10.14, 2-1 9.93 / 9.74; gaitmap 9.85 / 10.22, 9.96 / 9.83); read at the turning point, each
+    foot's are; and each foot ends near where it started (the protocol walks back to the start;
+    measured 0.06-0.28 m, gaitmap 0.80-1.80 m)."""
+    from gnssmocap.estimator.metrics import walk_legs
+
+    tr = trials[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = api.estimate(tr.session, api.EstimatorConfig(sensor_set="pelvis_feet"))
+    assert est.converged
+    legs = {f: walk_legs(est.t_s, est.segments[f].p_L, tr.trial_s, tr.uturn_s) for f in ("foot_l", "foot_r")}
+    for leg in ("out_m", "back_m"):
+        mean = 0.5 * (legs["foot_l"][leg] + legs["foot_r"][leg])
+        assert abs(mean - 10.0) <= 0.3, (name, leg, mean)
+    for f in ("foot_l", "foot_r"):
+        # read at the turning point instead of the U-turn's boundaries, every foot's legs are
+        # within the band (measured 10.03-10.28 m)
+        assert abs(legs[f]["to_turn_m"] - 10.0) <= 0.3 and abs(legs[f]["from_turn_m"] - 10.0) <= 0.3, (name, f, legs[f])
+        assert legs[f]["start_to_end_m"] < 0.5, (name, f, legs[f])
+        assert abs(legs[f]["start_to_end_v_m"]) < 0.05, (name, f, legs[f])  # a level floor

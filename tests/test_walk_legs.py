@@ -50,6 +50,16 @@ def test_walk_legs_on_a_synthetic_out_and_back_track():
     assert legs["back_m"] == pytest.approx(9.4, abs=1e-9)
     assert legs["start_to_end_m"] == pytest.approx(np.hypot(0.6, 0.8), abs=1e-9)
     assert legs["start_to_end_v_m"] == pytest.approx(0.12, abs=1e-9)
+    # the turning point: the half circle's point farthest from the start (radius 0.4 m)
+    a = np.linspace(0, np.pi, 100001)
+    far = np.hypot(10.0 + 0.4 * np.sin(a), 0.4 * (1 - np.cos(a)))
+    i = int(np.argmax(far))
+    assert legs["to_turn_m"] == pytest.approx(far[i], abs=2e-3)  # the track's 0.01-s samples
+    back_xy = np.array([10.0 - 9.4, 0.8])  # the end, in (forward, left)
+    turn_xy = np.array([10.0 + 0.4 * np.sin(a[i]), 0.4 * (1 - np.cos(a[i]))])
+    assert legs["from_turn_m"] == pytest.approx(np.linalg.norm(turn_xy - back_xy), abs=2e-3)
+    # it does not use the U-turn's annotation
+    assert walk_legs(t, p, (1.0, 13.0), (5.5, 8.5))["to_turn_m"] == legs["to_turn_m"]
     # the boundaries are read at the nearest time: a coarser grid (10 Hz) gives the same legs
     k = slice(None, None, 10)
     assert walk_legs(t[k], p[k], (1.0, 13.0), (6.0, 8.0))["back_m"] == pytest.approx(9.4, abs=1e-9)

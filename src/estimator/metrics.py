@@ -215,7 +215,9 @@ def walk_legs(t_s: np.ndarray, p_L: np.ndarray, trial_s: tuple[float, float], ut
     ``out_m`` = horizontal displacement from the trial start to the U-turn start, ``back_m`` =
     from the U-turn end to the trial end, ``start_to_end_m`` = from the trial start to its end
     (horizontal norms), and ``start_to_end_v_m`` = the vertical displacement from the trial
-    start to its end (0 on a level floor).
+    start to its end (0 on a level floor). Without the U-turn's annotation: ``to_turn_m`` = the
+    largest horizontal distance from the trial start over the trial (the turning point: where
+    the track is farthest from the start) and ``from_turn_m`` = from that point to the trial end.
     """
     t = np.asarray(t_s, float)
     p = np.asarray(p_L, float)
@@ -223,7 +225,11 @@ def walk_legs(t_s: np.ndarray, p_L: np.ndarray, trial_s: tuple[float, float], ut
         raise ValueError(f"positions {p.shape} do not match times {t.shape}")
     k = lambda ts: int(np.argmin(np.abs(t - ts)))  # noqa: E731
     (a, d), (b, c) = trial_s, uturn_s
+    span = p[k(a):k(d) + 1, :2]
+    far = int(np.argmax(np.linalg.norm(span - span[0], axis=1)))
     return {
+        "to_turn_m": float(np.linalg.norm(span[far] - span[0])),
+        "from_turn_m": float(np.linalg.norm(span[-1] - span[far])),
         "out_m": float(np.linalg.norm(p[k(b), :2] - p[k(a), :2])),
         "back_m": float(np.linalg.norm(p[k(d), :2] - p[k(c), :2])),
         "start_to_end_m": float(np.linalg.norm(p[k(d), :2] - p[k(a), :2])),
