@@ -231,6 +231,27 @@ def boundary_phases(trial) -> dict:
 PEER_ROLLING_DPS = float(np.rad2deg(1.0))
 
 
+#: a flag this close to an annotated toe-off or heel strike is within the annotation's
+#: resolution (one sample at 100 Hz)
+EVENT_TOLERANCE_S = 0.0101
+
+
+def swing_flag_kinds(t_s: np.ndarray, flags: np.ndarray, trial, foot: str) -> dict:
+    """The zero-velocity flags inside annotated swings of ``foot`` (within the trial), by kind:
+    ``at_event`` (within ``EVENT_TOLERANCE_S`` of the swing's toe-off or heel strike),
+    ``in_uturn`` (inside the annotated U-turn, where the feet shuffle) and ``elsewhere``."""
+    t = np.asarray(t_s, float)
+    f = np.asarray(flags, bool)
+    lo, hi = trial.trial_s
+    ua, ub = trial.uturn_s
+    out = {"at_event": 0, "in_uturn": 0, "elsewhere": 0}
+    for a, b in trial.swings_s[foot]:
+        for ti in t[f & (t > a + 1e-9) & (t < b - 1e-9) & (t >= lo - 1e-9) & (t <= hi + 1e-9)]:
+            kind = "at_event" if min(ti - a, b - ti) <= EVENT_TOLERANCE_S else "in_uturn" if ua <= ti <= ub else "elsewhere"
+            out[kind] += 1
+    return out
+
+
 def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON, zupt_threshold_dps: float | None = None) -> list[dict] | str:
     """gaitmap's RtsKalman on each Awinda foot stream (one process for all: numba compiles
     once), with ``level_walking`` on and off: per trial and foot the legs of its track
@@ -255,6 +276,7 @@ def ipol_peer(data: Path, python: Path = GAITMAP_PYTHON, zupt_threshold_dps: flo
                 g = peer[(name, foot)][lv]
                 legs[foot] = walk_legs(t, g["p"], tr.trial_s, tr.uturn_s)
                 row.setdefault(foot, {})["samples"] = stance_agreement(t, g["zupt"], tr.swings_s[foot], tr.trial_s).to_dict()
+                row[foot]["swing_flag_kinds"] = swing_flag_kinds(t, g["zupt"], tr, foot)
             legs["feet_mean"] = {k: 0.5 * (legs["foot_l"][k] + legs["foot_r"][k]) for k in FEET_MEAN_KEYS}
             row[f"legs_{lv}"] = legs
         rows.append(row)
@@ -281,9 +303,12 @@ def ipol(data: Path, models: tuple[str, ...] = ("default", "none of the foot ter
                "gnss_terms": any("GNSS" in line for line in est.log)}
         for foot in ("foot_l", "foot_r"):
             s = trial.session.imus[foot]
+            det = detect_stance_samples(s, cfg.stance)
             row[foot] = {
-                "samples": stance_agreement(s.t_s, detect_stance_samples(s, cfg.stance), trial.swings_s[foot], trial.trial_s).to_dict(),
+                "samples": stance_agreement(s.t_s, det, trial.swings_s[foot], trial.trial_s).to_dict(),
                 "instants": stance_agreement(est.t_s, est.stance[foot], trial.swings_s[foot], trial.trial_s).to_dict(),
+                "swing_flag_kinds": swing_flag_kinds(s.t_s, det, trial, foot),
+                "swing_flag_kinds_instants": swing_flag_kinds(est.t_s, est.stance[foot], trial, foot),
             }
             if cfg.terms.stance_samples != "off":  # the flags of the zero velocity at every stance sample
                 row[foot]["term_samples"] = stance_agreement(
@@ -412,6 +437,20 @@ def awinda_side_by_side(ours_rows: list[dict], peer, peer_rolling=None) -> list[
                 o = q["legs_off"]
                 L.append(f"| {name} | {label} | {c2(q['foot_l']['samples'])} | {c2(q['foot_r']['samples'])} | "
                          f"{lg(o['foot_l'])} | {lg(o['foot_r'])} | {lg(o['feet_mean'])} | {len(_legs_outside(o, ('foot_l', 'foot_r')))} |")
+    L += ["", "Flags inside annotated swings by kind (at the samples; ours: our detector, at the instants in brackets): "
+          f"within {1000 * EVENT_TOLERANCE_S:.0f} ms of the swing's toe-off or heel strike (the annotation's resolution) / "
+          "inside the annotated U-turn / elsewhere.", "",
+          "| trial | estimator | foot_l | foot_r |", "|---|---|---|---|"]
+    kd = lambda k: f"{k['at_event']} / {k['in_uturn']} / {k['elsewhere']}"  # noqa: E731
+    for g in peer:
+        name = g["trial"]
+        for r in ours_rows:
+            if r["trial"] == name and "swing_flag_kinds" in r["foot_l"]:
+                L.append(f"| {name} | ours [{r.get('model', 'default')}] | "
+                         + " | ".join(f"{kd(r[f]['swing_flag_kinds'])} ({kd(r[f]['swing_flag_kinds_instants'])})" for f in ("foot_l", "foot_r")) + " |")
+        for label, by in peers:
+            if name in by and "swing_flag_kinds" in by[name]["foot_l"]:
+                L.append(f"| {name} | {label} | " + " | ".join(kd(by[name][f]["swing_flag_kinds"]) for f in ("foot_l", "foot_r")) + " |")
     L += ["", "Without the U-turn's annotation: the trial start to the turning point (where the foot is farthest "
           "from the start) / the turning point to the trial end (m), per foot and their mean, and each foot's "
           "horizontal distance from its start at the trial end (the protocol walks back to the start).", "",

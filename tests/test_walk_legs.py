@@ -130,3 +130,10 @@ def test_the_peer_is_marked_unavailable_without_its_environment(tmp_path):
     st = ImuStream(name="f", segment="foot_r", t_s=np.arange(10) / 100.0, acc_S=np.zeros((10, 3)), gyr_S=np.zeros((10, 3)))
     assert real.gaitmap_runs({"a": st}, python=tmp_path / "no-python").startswith("unavailable")
     assert real.awinda_side_by_side([], "unavailable: x")[-2] == "gaitmap: unavailable: x"
+
+
+def test_swing_flags_by_kind():
+    trial = SimpleNamespace(swings_s={"foot_l": np.array([[1.0, 1.4], [3.0, 3.2]])}, trial_s=(0.0, 5.0), uturn_s=(2.9, 3.5))
+    t = np.round(np.arange(0, 5.0, 0.01), 2)
+    flags = np.isin(t, [0.5, 1.01, 1.2, 1.39, 3.1, 4.0])  # stance, at toe-off, mid-swing, at heel strike, U-turn, stance
+    assert real.swing_flag_kinds(t, flags, trial, "foot_l") == {"at_event": 2, "in_uturn": 1, "elsewhere": 1}
