@@ -277,6 +277,15 @@ class SolverOptions:
     #: or ``inertial`` (those tracks then made consistent with each sensor's IMU increments,
     #: ``initial_guess.inertial_track``; docs/solver.md)
     initial_guess: str = "inertial"
+    #: the smoother's curvature of the stance-height prior's redescending loss: ``clipped`` in
+    #: every pass (its negative curvature beyond the inflection set to zero: no inertia
+    #: corrections, but a linear tail — the dual infeasibility fell x0.7-0.8 per iteration and
+    #: the 320 s walk took 208 iterations), or ``exact-final``: the first pass clipped to
+    #: ``stance_height_switch_tol``, then the loss's exact Hessian from there (Newton's
+    #: quadratic convergence near the minimum the clipped start leads to; docs/solver.md)
+    stance_height_hessian: str = "clipped"
+    #: ``exact-final``: the scaled tolerance of the clipped first pass before the exact passes
+    stance_height_switch_tol: float = 1e-3
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -297,6 +306,9 @@ class SolverOptions:
             raise InputError(f"solver_options.first_pass_tol must be >= 0 (0: off), got {self.first_pass_tol}")
         if self.mumps_mem_percent < 1:
             raise InputError(f"solver_options.mumps_mem_percent must be >= 1, got {self.mumps_mem_percent}")
+        _choice("solver_options.stance_height_hessian", self.stance_height_hessian, ("clipped", "exact-final"))
+        if not (self.stance_height_switch_tol > 0):
+            raise InputError(f"solver_options.stance_height_switch_tol must be > 0, got {self.stance_height_switch_tol}")
 
 
 @dataclass(frozen=True)

@@ -362,6 +362,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         pre.log.append("GNSS: robust.gnss_graduated skipped: the exported solver has the robust GNSS stage only")
     if gnss_graduated:
         spec = replace(spec, gnss_loss="none")
+    sh_exact_ok = not isinstance(codegen, ExportedSolver)  # an exported solver has its problem's stages only
     problem, cg_report = prepare_problem(spec, codegen)
     l_S = antenna_lever_arm(session, pre, spec, cfg)
     problem.set_lever_arm(l_S)
@@ -416,10 +417,17 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     robust_may_follow = (cfg.robust.contacts == "on" and cfg.robust.loss != "none" and spec.contacts_loss == "none"
                          and "contacts" in problem.params.names())
     so = cfg.solver_options
-    if robust_may_follow and so.backend == "ipopt" and so.first_pass_tol > so.tol:
-        # the least-squares pass only has to show the zero-velocity outliers: solved loosely
-        # (IPOPT's absolute dual tolerance off), finished by the robust pass or at ``tol`` below
-        loose = replace(so, tol=so.first_pass_tol, acceptable_tol=max(so.acceptable_tol, so.first_pass_tol),
+    # the stance-height pairs' exact Hessian after a clipped first pass (``stance_height_hessian``):
+    # the clipped curvature keeps the first iterations free of inertia corrections and leads to
+    # the minimum, the exact one then converges to it without the clipped form's linear tail
+    sh_exact = (so.stance_height_hessian == "exact-final" and so.backend == "ipopt" and bool(spec.height_pairs)
+                and spec.terms.stance_height != "off" and spec.stance_height_hessian != "exact" and sh_exact_ok)
+    loose_tol = max(so.first_pass_tol if robust_may_follow else 0.0, so.stance_height_switch_tol if sh_exact else 0.0)
+    if so.backend == "ipopt" and loose_tol > so.tol:
+        # the first pass only has to show the zero-velocity outliers / reach the exact Hessian's
+        # region: solved loosely (IPOPT's absolute dual tolerance off), finished by the later
+        # pass or at ``tol`` below
+        loose = replace(so, tol=loose_tol, acceptable_tol=max(so.acceptable_tol, loose_tol),
                         constr_viol_tol=max(so.constr_viol_tol, 1e-6), ipopt={"dual_inf_tol": 1e20, **so.ipopt})
         x, lam_g, lam_x, _ = solve(x0, with_solver=make_solver(problem.nlp, loose, "smoother", callback=cb))
         loose_first = True
@@ -444,6 +452,9 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     if gnss_graduated and passes[-1].converged:
         pre.log.append(f"GNSS: the {gnss_loss_final} loss from the least-squares solution (robust.gnss_graduated)")
         spec = replace(spec, gnss_loss=gnss_loss_final)
+        rebuild = True
+    if sh_exact and passes[-1].converged:
+        spec = replace(spec, stance_height_hessian="exact")
         rebuild = True
     if rebuild:
         problem, rep = prepare_problem(spec, codegen)

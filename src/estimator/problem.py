@@ -208,8 +208,10 @@ class Problem:
                 z = np.array([[L.idx(s, "p", a)[2], L.idx(s, "p", b)[2]] for s, b, a in sp.height_pairs])
                 # the clipped Hessian (assembly): the redescending loss's negative curvature
                 # beyond its inflection (a ramp's stances) otherwise costs IPOPT inertia
-                # corrections, the IRLS weight alone a linear tail; same solution
-                self._add_robust("stance_height", f, z, loss, clipped=True)
+                # corrections far from the minimum, the IRLS weight alone a linear tail; same
+                # solution. "exact" (the smoother's passes from a clipped pass's solution): the
+                # loss's own Hessian, without the clipped form's linear tail
+                self._add_robust("stance_height", f, z, loss, clipped=sp.stance_height_hessian != "exact")
         a = sp.antenna_sensor
         if a is not None and t.gnss_position and sp.gnss_error == "markov":
             # the fix sees the antenna plus the receiver's correlated error e (config.GnssError)

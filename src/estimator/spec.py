@@ -56,6 +56,9 @@ class ProblemSpec:
     def calibrated(self) -> bool:
         return bool(self.calib_lengths or self.calib_mounts)
     gnss_error: str = "white"  # "markov": GNSS position-error states (config.GnssError)
+    #: the stance-height pairs' Hessian: "clipped" (the loss's negative curvature set to zero)
+    #: or "exact" (the smoother's passes after the first, ``solver_options.stance_height_hessian``)
+    stance_height_hessian: str = "clipped"
 
     @property
     def instant_extras(self) -> tuple[tuple[str, int], ...]:
@@ -95,6 +98,8 @@ class ProblemSpec:
             d["departure"] = True
         if self.gnss_error != "white":  # the white model's key (and codegen cache) as before
             d["gnss_error"] = self.gnss_error
+        if self.stance_height_hessian != "clipped":  # the clipped form's key as before
+            d["stance_height_hessian"] = self.stance_height_hessian
         return json.dumps(d, sort_keys=True, default=str)
 
 

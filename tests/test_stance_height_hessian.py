@@ -1,0 +1,69 @@
+"""``solver_options.stance_height_hessian``: the smoother's stance-height pairs with the clipped
+curvature in the first pass and the loss's exact Hessian from its solution (``exact-final``)
+reach the clipped smoother's optimum."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gnssmocap import api
+from gnssmocap.errors import InputError
+from gnssmocap.estimator.config import EstimatorConfig, SolverOptions
+from gnssmocap.sim import SimConfig, simulate
+
+
+def test_unknown_choice_and_tolerance_are_refused():
+    with pytest.raises(InputError, match="stance_height_hessian"):
+        SolverOptions(stance_height_hessian="exact-always")
+    with pytest.raises(InputError, match="stance_height_switch_tol"):
+        SolverOptions(stance_height_switch_tol=0.0)
+
+
+def test_the_exact_form_has_its_own_structure_key():
+    """The exact form is another compiled structure; the clipped form's key is the former one
+    (its compiled code stays cached)."""
+    from gnssmocap.estimator.spec import ProblemSpec
+    from gnssmocap.estimator.config import Terms
+
+    base = ProblemSpec(sensors=("foot_l",), segments={"foot_l": "foot_l"}, n_inst=3, terms=Terms(), chain="none",
+                       antenna_sensor=None, feet=("foot_l",), height_pairs=(("foot_l", 2, 0),))
+    exact = replace(base, stance_height_hessian="exact")
+    assert base.key() != exact.key()
+    assert "stance_height_hessian" not in base.key()
+
+
+def _stance_height_losses(est_problem) -> list[str]:
+    return [s.loss for s in est_problem.nlp.stages if s.name == "stance_height"]
+
+
+@pytest.mark.slow
+def test_exact_final_reaches_the_clipped_optimum():
+    s = simulate(SimConfig(scenario="walking", seed=5, still_s=3.0, duration_s=16.0))
+    keep_ref: dict = {}
+    keep_new: dict = {}
+    from gnssmocap.estimator import estimate as E
+
+    orig = E.run_smoother
+
+    def run(*a, keep=None, **k):  # the last pass's problem, to see which Hessian it had
+        return orig(*a, keep=run.keep, **k)
+
+    E.run_smoother = run
+    try:
+        run.keep = keep_ref
+        ref = api.estimate(s, EstimatorConfig(), codegen=False)
+        run.keep = keep_new
+        new = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=exact-final"]),
+                           codegen=False)
+    finally:
+        E.run_smoother = orig
+    assert ref.converged and new.converged, (ref.stats.status, new.stats.status)
+    # the clipped pass then at least one pass with the exact Hessian of the loss
+    assert len(new.stats.extra["passes"]) >= 2
+    assert _stance_height_losses(keep_ref["problem"]) == ["geman+clipped"]
+    assert _stance_height_losses(keep_new["problem"]) == ["geman"]
+    # the same minimum (or a lower one), the same states
+    assert new.stats.cost <= ref.stats.cost * (1 + 1e-6)
+    dp = max(float(np.abs(ref.sensors[k].p_L - new.sensors[k].p_L).max()) for k in ref.sensors)
+    assert dp < 1e-3
