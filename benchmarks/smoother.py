@@ -1,7 +1,7 @@
 """Accuracy and timing of the smoother on the thesis' scenarios.
 
     python benchmarks/smoother.py [--out benchmarks/out] [--repeats 3] [--skip-long]
-    python benchmarks/smoother.py --scaling [--horizons 40,80,160,320] [--backends ipopt,gauss-newton]
+    python benchmarks/smoother.py --scaling [--horizons 40,80,160,320] [--backends ipopt,gauss-newton] [--set KEY=VALUE ...]
 
 Writes ``smoother.json`` and ``smoother.md`` into the output directory:
 - accuracy: walking (white and correlated GNSS noise) with GNSS + contacts, contacts only and
@@ -14,7 +14,8 @@ Writes ``smoother.json`` and ``smoother.md`` into the output directory:
   sessions of each horizon, per backend: wall and CPU time, peak RSS (``wait4``'s
   ``ru_maxrss`` of the child), iterations and (Gauss-Newton backend) factorizations, medians of
   ``--repeats``; ratios to the 80 s row and the peak RSS per second of recording (the slope
-  between the two longest horizons) from the same run.
+  between the two longest horizons) from the same run; ``--set`` overrides go to every run
+  (and into the file names: ``scaling-<overrides>.{json,md}``).
 Seeds are fixed; the figures are medians where runs repeat. Nothing here is asserted.
 """
 
@@ -125,7 +126,8 @@ def _child_run(cmd: list[str]) -> tuple[int, float, float, float]:
     return proc.returncode, time.perf_counter() - t0, ru.ru_utime + ru.ru_stime, ru.ru_maxrss / 1024.0
 
 
-def scaling(tmp: Path, horizons: list[float], backends: list[str], repeats: int, scenario: str = "walking") -> dict:
+def scaling(tmp: Path, horizons: list[float], backends: list[str], repeats: int, scenario: str = "walking",
+            sets: list[str] | None = None) -> dict:
     rows = []
     for T in horizons:
         path, _ = _session(tmp, f"{scenario}{T:g}", scenario=scenario, seed=11, duration_s=float(T))
@@ -137,6 +139,8 @@ def scaling(tmp: Path, horizons: list[float], backends: list[str], repeats: int,
                        "--set", f"solver_options.backend={be}"]
                 if scenario == "biking":
                     cmd.append("--no-contacts")
+                for kv in sets or []:
+                    cmd += ["--set", kv]
                 rc, wall, cpu, rss = _child_run(cmd)
                 r = api.load_result(out) if out.exists() else None
                 runs.append({"exit": rc, "wall_s": wall, "cpu_s": cpu, "peak_rss_mb": rss,
@@ -160,7 +164,7 @@ def scaling(tmp: Path, horizons: list[float], backends: list[str], repeats: int,
             r_slope = (b["peak_rss_mb"] - a["peak_rss_mb"]) / (b["horizon_s"] - a["horizon_s"])
             for r in mine:
                 r["rss_mb_per_s"] = r_slope
-    return {"rows": rows}
+    return {"rows": rows, "sets": list(sets or [])}
 
 
 def _scaling_md(res: dict) -> str:
@@ -197,14 +201,17 @@ def main() -> int:
     ap.add_argument("--horizons", default="40,80,160,320", help="--scaling: session lengths in s")
     ap.add_argument("--backends", default="ipopt,gauss-newton", help="--scaling: solver backends")
     ap.add_argument("--scenario", default="walking", choices=("walking", "biking"), help="--scaling: scenario")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="--scaling: a configuration override")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.scaling:
         with tempfile.TemporaryDirectory() as td:
             res = scaling(Path(td), [float(h) for h in args.horizons.split(",")], args.backends.split(","),
-                          args.repeats, args.scenario)
+                          args.repeats, args.scenario, args.set)
         stem = "scaling" if args.scenario == "walking" else f"scaling-{args.scenario}"
+        if args.set:
+            stem += "-" + "-".join(kv.split(".")[-1].replace("=", "_") for kv in args.set)
         (out / f"{stem}.json").write_text(json.dumps(res, indent=2, default=float))
         (out / f"{stem}.md").write_text(_scaling_md(res))
         print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}")

@@ -52,7 +52,8 @@ def test_exact_final_reaches_the_clipped_optimum():
     E.run_smoother = run
     try:
         run.keep = keep_ref
-        ref = api.estimate(s, EstimatorConfig(), codegen=False)
+        ref = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=clipped"]),
+                           codegen=False)
         run.keep = keep_new
         new = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=exact-final"]),
                            codegen=False)
