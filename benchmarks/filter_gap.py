@@ -2,6 +2,14 @@
 
     python benchmarks/filter_gap.py [--seeds 11 12 13] [--duration 70] [--window 10]
                                     [--noise white correlated:30 correlated:300] [--out benchmarks/out]
+    nice -n 19 python benchmarks/filter_gap.py --seeds 0 1 ... 9 --duration 80 --noise correlated:30 \
+        --error-models white markov [--ref-only]
+
+With ``--error-models`` ours run once per ``gnss.error_model`` and every (noise, seed) is
+appended to ``filter_gap_<duration>s.jsonl`` as it finishes (resumable: a done row is kept);
+``--ref-only`` computes only the reference pair (seconds per seed), for the optimal pair's gap
+on many seeds. Each row also holds the raw fixes' horizontal RMSE and the bound smoother of
+``gnss_bound.py`` (relative track known, only the offset and the error estimated).
 
 The thesis saw its filter and smoother "differing about 1 m at most" on a biking recording.
 How far apart a causal estimate and a smoothed one must be is not a property of the estimator
@@ -156,45 +164,123 @@ def reference_pair(session, model: GnssModel, noise: str) -> dict:
     return out
 
 
+def _bound(s, model: GnssModel, noise: str) -> dict:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gnss_bound", Path(__file__).with_name("gnss_bound.py"))
+    gb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gb)
+    t_fix, err = gb.session_error(s)
+    b = gb.bound_rmse(err[:, :2], t_fix, model.sigma_hor_m, model.tau_pos_s if noise == "correlated" else 0.0)
+    return {"raw_h_m": b["raw_m"], "bound_filter_m": b["filter_m"], "bound_smoother_m": b["smoother_m"]}
+
+
+def run_row(spec: str, seed: int, duration: float, window: int, error_models: tuple, ref_only: bool) -> dict:
+    noise, model = _noise(spec)
+    cfg = SimConfig(scenario="biking", seed=seed, duration_s=duration, gnss_noise=noise)
+    s = simulate(replace(cfg, gnss=model))
+    t_truth = s.truth.t_s
+    ref = reference_pair(s, model, noise)
+    row = {"noise": spec, "seed": seed, "duration_s": duration, **_bound(s, model, noise)}
+    for kind in ("white", "gm"):
+        f, sm_ = ref[kind]
+        row[f"ref_{kind}"] = _gap(f, sm_, t_truth, float(t_truth[0]))
+        row[f"ref_{kind}_filter_rmse_h_m"] = _rmse_h(f, ref["truth"])
+        row[f"ref_{kind}_smoother_rmse_h_m"] = _rmse_h(sm_, ref["truth"])
+    if ref_only:
+        return row
+    for em in error_models:
+        ecfg = api.EstimatorConfig().with_terms(contacts=False)
+        if em is not None:
+            ecfg = ecfg.with_overrides([f"gnss.error_model={em}"])
+        sm = api.estimate(s, ecfg)
+        fi = api.estimate(s, ecfg.replace(solver="filter", window=window))
+        t = sm.t_s
+        idx = np.clip(np.searchsorted(t_truth, t - 1e-9), 0, len(t_truth) - 1)
+        p_true = s.truth.segments["pelvis"].p_L[idx]
+        key = "ours" if em is None else f"ours_{em}"
+        row[key] = _gap(fi.segments["pelvis"].p_L, sm.segments["pelvis"].p_L, t, float(t[0]))
+        row[f"{key}_filter_rmse_h_m"] = _rmse_h(fi.segments["pelvis"].p_L, p_true)
+        row[f"{key}_smoother_rmse_h_m"] = _rmse_h(sm.segments["pelvis"].p_L, p_true)
+        row[f"{key}_filter_converged"] = bool(fi.stats.converged)
+    return row
+
+
+def _f(r: dict, key: str) -> str:
+    return f"{r[key]['rms_m']:.2f} / {r[key]['max_m']:.2f}" if key in r else "-"
+
+
+def summary_many(rows: list[dict], models: tuple) -> list[str]:
+    """The per-seed table of ``--error-models`` runs (the optimal pair beside ours)."""
+    md = ["| noise | seed | raw | bound S | ref gm gap | ref gm filter / smoother RMSE | "
+          + " | ".join(f"ours {m} gap | ours {m} filter / smoother RMSE" for m in models) + " |",
+          "|---" * (6 + 2 * len(models)) + "|"]
+    for r in rows:
+        cells = [f"{r['raw_h_m']:.2f}", f"{r['bound_smoother_m']:.2f}", _f(r, "ref_gm"),
+                 f"{r['ref_gm_filter_rmse_h_m']:.2f} / {r['ref_gm_smoother_rmse_h_m']:.2f}"]
+        for m in models:
+            k = f"ours_{m}"
+            cells += [_f(r, k), f"{r[k + '_filter_rmse_h_m']:.2f} / {r[k + '_smoother_rmse_h_m']:.2f}" if k in r else "-"]
+        md.append(f"| {r['noise']} | {r['seed']} | " + " | ".join(cells) + " |")
+    md.append("")
+    for spec in sorted({r["noise"] for r in rows}):
+        sel = [r for r in rows if r["noise"] == spec]
+        g = [r["ref_gm"]["rms_m"] for r in sel]
+        md.append(f"- {spec} ({len(sel)} seeds): optimal pair's gap RMS median {np.median(g):.2f} m, min {np.min(g):.2f}, "
+                  f"max {np.max(g):.2f}, above 1.0 m on {sum(x > 1.0 for x in g)}/{len(g)}; bound smoother / raw median "
+                  f"{np.median([r['bound_smoother_m'] / r['raw_h_m'] for r in sel]):.2f}")
+        for m in models:
+            k = f"ours_{m}"
+            got = [r for r in sel if k in r]
+            if got:
+                md.append(f"  - ours {m} ({len(got)} seeds): gap RMS median {np.median([r[k]['rms_m'] for r in got]):.2f} m, "
+                          f"max {np.max([r[k]['rms_m'] for r in got]):.2f}; smoother / raw median "
+                          f"{np.median([r[k + '_smoother_rmse_h_m'] / r['raw_h_m'] for r in got]):.2f}, smoother / bound median "
+                          f"{np.median([r[k + '_smoother_rmse_h_m'] / r['bound_smoother_m'] for r in got]):.2f}")
+    return md
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13])
     ap.add_argument("--duration", type=float, default=70.0)
     ap.add_argument("--window", type=int, default=10)
     ap.add_argument("--noise", nargs="+", default=["white", "correlated:30", "correlated:300"])
+    ap.add_argument("--error-models", nargs="+", default=None, help="white / markov: ours once per model, resumable jsonl")
+    ap.add_argument("--ref-only", action="store_true", help="with --error-models: only the reference pair")
     ap.add_argument("--out", default="benchmarks/out")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.error_models:
+        models = tuple(args.error_models)
+        path = out / f"filter_gap_{args.duration:g}s{'_ref' if args.ref_only else ''}.jsonl"
+        rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+        done = {(r["noise"], r["seed"]) for r in rows}
+        for spec in args.noise:
+            for seed in args.seeds:
+                if (spec, seed) in done:
+                    continue
+                r = run_row(spec, seed, args.duration, args.window, models, args.ref_only)
+                rows.append(r)
+                print(json.dumps(r), flush=True)
+                with path.open("a") as f:
+                    f.write(json.dumps(r) + "\n")
+        md = [f"# Filter vs smoother while biking, {args.duration:g} s: ours by error model and the optimal pair", "",
+              "Gap = horizontal distance between the filter's and the smoother's pelvis (ours) / antenna (reference), "
+              "RMS / max (m); RMSE: pelvis horizontal against the truth (m).", ""] + summary_many(rows, models)
+        (out / path.with_suffix(".md").name).write_text("\n".join(md) + "\n")
+        return 0
     rows = []
     for spec in args.noise:
         noise, model = _noise(spec)
         for seed in args.seeds:
-            cfg = SimConfig(scenario="biking", seed=seed, duration_s=args.duration, gnss_noise=noise)
-            s = simulate(replace(cfg, gnss=model))
-            ecfg = api.EstimatorConfig().with_terms(contacts=False)
-            sm = api.estimate(s, ecfg)
-            fi = api.estimate(s, ecfg.replace(solver="filter", window=args.window))
-            t = sm.t_s
-            t0 = float(t[0])
-            idx = np.clip(np.searchsorted(s.truth.t_s, t - 1e-9), 0, len(s.truth.t_s) - 1)
-            p_true = s.truth.segments["pelvis"].p_L[idx]
-            ours = _gap(fi.segments["pelvis"].p_L, sm.segments["pelvis"].p_L, t, t0)
-            ref = reference_pair(s, model, noise)
-            row = {"noise": spec, "seed": seed, "ours": ours,
-                   "ours_filter_rmse_h_m": _rmse_h(fi.segments["pelvis"].p_L, p_true),
-                   "ours_smoother_rmse_h_m": _rmse_h(sm.segments["pelvis"].p_L, p_true),
-                   "filter_converged": bool(fi.stats.converged)}
-            for kind in ("white", "gm"):
-                f, sm_ = ref[kind]
-                fk, sk = f[idx], sm_[idx]
-                row[f"ref_{kind}"] = _gap(fk, sk, t, t0)
-                row[f"ref_{kind}_filter_rmse_h_m"] = _rmse_h(fk, ref["truth"][idx])
-                row[f"ref_{kind}_smoother_rmse_h_m"] = _rmse_h(sk, ref["truth"][idx])
-            rows.append(row)
+            r = run_row(spec, seed, args.duration, args.window, (None,), False)
+            rows.append(r)
+            ours = r["ours"]
             print(f"{spec:>15} seed {seed}: gap ours {ours['rms_m']:.2f}/{ours['max_m']:.2f} m, "
-                  f"ref white {row['ref_white']['rms_m']:.2f}/{row['ref_white']['max_m']:.2f} m, "
-                  f"ref gm {row['ref_gm']['rms_m']:.2f}/{row['ref_gm']['max_m']:.2f} m (RMS/max)", flush=True)
+                  f"ref white {r['ref_white']['rms_m']:.2f}/{r['ref_white']['max_m']:.2f} m, "
+                  f"ref gm {r['ref_gm']['rms_m']:.2f}/{r['ref_gm']['max_m']:.2f} m (RMS/max)", flush=True)
     (out / "filter_gap.json").write_text(json.dumps({"duration_s": args.duration, "window": args.window, "rows": rows}, indent=2))
     md = ["# Filter vs smoother while biking: our gap and the optimal linear-Gaussian pair's", "",
           f"biking {args.duration:g} s, GNSS, no contacts, filter window {args.window}; horizontal pelvis (ours) / "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -212,13 +213,26 @@ class GnssError:
         estimate (``gnssmocap.estimator.gnss_error.fit_error_model``: the autocorrelation of
         the fixes against a first track without GNSS, or with white GNSS when there are no
         contacts) and use them instead of the configured ones; ``markov`` only.
+    velocity_tau_s: correlation time (s) of the receiver's velocity error, first-order
+        Gauss-Markov; 0 (default): the velocities are white, as the thesis takes them. With
+        tau > 0 each velocity's reported sigma is multiplied by ``sqrt((1 + rho) / (1 - rho))``,
+        rho = exp(-epoch spacing / tau) (``problem.gnss_velocity_sigma_factor``): the long-run
+        variance of the correlated sequence, so that M correlated velocities carry the
+        information M (1 - rho) / (1 + rho) independent ones would, not M. Doppler velocities are
+        smoothed by the receiver's own filter over about a second (the simulator's default
+        ``GnssModel.tau_vel_s`` = 1 s: at 4 Hz the factor is 2.84). Both error models; the
+        smoother and the filter. docs/gnss-error.md ("The velocities' correlation") measures it.
     """
 
     error_model: str = "white"
     estimate_params: bool = False
+    velocity_tau_s: float = 0.0
 
     def __post_init__(self) -> None:
         _choice("gnss.error_model", self.error_model, GNSS_ERROR_MODELS)
+        v = self.velocity_tau_s
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise InputError(f"gnss.velocity_tau_s must be a finite number >= 0 (s), got {v!r}", field="gnss.velocity_tau_s")
 
 
 @dataclass(frozen=True)

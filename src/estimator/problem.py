@@ -57,6 +57,7 @@ from gnssmocap.estimator.stage_functions import (  # noqa: F401
     tangent_dim,
     _arrival_fun,
     gnss_error_params,
+    gnss_velocity_sigma_factor,
     gnss_white_sigmas,
 )
 
@@ -585,6 +586,8 @@ class Problem:
         self._gnss_k_applied = np.nonzero(pos_flag)[0]  # window instants with a fix applied
         if sp.gnss_error == "markov":
             sh, sv = gnss_white_sigmas(cfg.sigmas, sh, sv)
+        if cfg.gnss.velocity_tau_s > 0 and g is not None and len(g.k) > 1:
+            ss = ss * gnss_velocity_sigma_factor(cfg.gnss.velocity_tau_s, g.t_epoch_s)
         ll = np.broadcast_to(l_S, (n, 3))
         extra = [] if sp.gnss_loss == "none" else [np.full(n, cfg.robust.scale)]
         if "gnss_position" in P.names():

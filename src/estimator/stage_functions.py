@@ -257,6 +257,21 @@ def gnss_error_params(sigmas, T_s: float) -> dict[str, float]:
             "sig_w_vert": sigmas.gnss_err_vert_m * float(np.sqrt(1.0 - a_v * a_v))}
 
 
+def gnss_velocity_sigma_factor(tau_s: float, t_epoch_s: np.ndarray) -> float:
+    """The factor on the receiver's velocity sigmas when their errors are first-order
+    Gauss-Markov with correlation time ``tau_s`` (s; ``gnss.velocity_tau_s``) at the epochs
+    ``t_epoch_s`` (s): ``sqrt((1 + rho) / (1 - rho))``, rho = exp(-median spacing / tau). For
+    an AR(1) sequence of M values with correlation rho, a constant (or slowly varying) quantity
+    seen through all of them is known to ``sigma^2 (1 + rho) / ((1 - rho) M)`` (the long-run
+    variance), which the white residuals reproduce with this factor. 1 for tau = 0 or fewer
+    than two epochs."""
+    t = np.asarray(t_epoch_s, dtype=float)
+    if tau_s <= 0 or len(t) < 2:
+        return 1.0
+    rho = float(np.exp(-float(np.median(np.diff(t))) / tau_s))
+    return float(np.sqrt((1.0 + rho) / (1.0 - rho)))
+
+
 def gnss_white_sigmas(sigmas, sig_hor: np.ndarray, sig_vert: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The white part of the receiver-reported sigmas (m) under the ``markov`` error model: the
     reported accuracy is the total error, of which sigma_e is the correlated part, so
