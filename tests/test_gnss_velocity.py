@@ -90,3 +90,17 @@ def test_heading_bound_weighs_the_prior_against_the_fixes():
     pv = gnss_bound.bound_rmse_heading(err, t, track, 2.1, 30.0, vel=vel)
     pw = gnss_bound.bound_rmse_heading(err, t, track, 2.1, 30.0, vel={**vel, "tau": 0.0})
     assert pw["heading_sigma_deg"] < pv["heading_sigma_deg"] < pos["heading_sigma_deg"]
+
+
+def test_diagnosis_splits_an_error_into_offset_heading_and_scale():
+    spec = importlib.util.spec_from_file_location("gnss_diag", Path(__file__).parents[1] / "benchmarks" / "gnss_diag.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    t = np.linspace(0.0, 60.0, 300)
+    track = np.stack([1.5 * t, 8.0 * np.sin(t / 7.0)], axis=1)
+    r = track - track.mean(axis=0)
+    psi, s, c = np.radians(2.0), 0.03, np.array([1.0, -0.5])
+    d = c + psi * np.stack([-r[:, 1], r[:, 0]], axis=1) + s * r
+    out = diag.decompose(d, track)
+    assert abs(out["heading_fit_deg"] - 2.0) < 1e-9 and abs(out["scale_pct"] - 3.0) < 1e-9
+    assert abs(out["offset_m"] - np.hypot(1.0, -0.5)) < 1e-9 and out["rest_m"] < 1e-9
