@@ -254,7 +254,8 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.error_models:
         models = tuple(args.error_models)
-        path = out / f"filter_gap_{args.duration:g}s{'_ref' if args.ref_only else ''}.jsonl"
+        tag = "" if args.ref_only or models == ("white", "markov") else "_" + "-".join(models)
+        path = out / f"filter_gap_{args.duration:g}s{'_ref' if args.ref_only else ''}{tag}.jsonl"
         rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
         done = {(r["noise"], r["seed"]) for r in rows}
         for spec in args.noise:
