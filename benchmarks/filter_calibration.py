@@ -6,8 +6,9 @@
 Per simulated session (the realistic default subject, correlated default GNSS; 80 s walking by
 default) and per case: ``filter`` (the default filter), ``calN`` (the filter with
 ``filter_calibrate_s = N``), ``smoother`` (the default smoother, for reference),
-``smoother_cal`` (the smoother with ``calibrate.lengths/mounts = on``); a ``_markov`` suffix
-(``cal30_markov``) adds ``gnss.error_model = markov``. Metrics: pelvis
+``smoother_cal`` (the smoother with ``calibrate.lengths/mounts = on``); suffixes add overrides
+(``SUFFIXES``: ``_markov`` the Gauss-Markov error states, ``_ht`` the filter's heading
+transport; joined as in ``cal30_markov_ht``). Metrics: pelvis
 horizontal RMSE over the whole session and over t >= 40 s (every case's causal part for
 N <= 40), pelvis heading RMSE, the raw fixes' horizontal RMSE against the true antenna, wall
 and CPU (process) time of the estimate, steps not converged, and the calibrated lengths' errors
@@ -67,10 +68,25 @@ def _metrics(est, s) -> dict:
     return out
 
 
+#: case suffixes and the overrides they add (several may be joined, e.g. ``cal30_markov_ht``)
+SUFFIXES = {
+    "_markov": ["gnss.error_model=markov"],  # the Gauss-Markov GNSS error states (docs/gnss-error.md)
+    "_white": ["gnss.error_model=white"],
+    "_ht": ["filter_heading_transport=true"],  # docs/filter.md, "Heading"
+    "_noht": ["filter_heading_transport=false"],
+    "_fej": ["filter_first_estimates=true"],  # first-estimate Jacobians (docs/filter.md, "Heading")
+    "_oc": ["filter_observability_constraint=true"],  # the observability constraint (same section)
+}
+
+
 def _config(case: str):
     base = api.EstimatorConfig()
-    if case.endswith("_markov"):  # the Gauss-Markov GNSS error states (docs/gnss-error.md)
-        base, case = base.with_overrides(["gnss.error_model=markov"]), case[: -len("_markov")]
+    found = True
+    while found:
+        found = False
+        for suf, ov in SUFFIXES.items():
+            if case.endswith(suf):
+                base, case, found = base.with_overrides(ov), case[: -len(suf)], True
     if case == "filter":
         return base.replace(solver="filter")
     if case.startswith("cal"):
@@ -140,20 +156,26 @@ def main() -> int:
     ap.add_argument("--cases", nargs="+", default=["filter", "cal30", "smoother"])
     ap.add_argument("--scenario", default="walking")
     ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--noise", choices=("correlated", "white"), default=None,
+                    help="the simulator's GNSS noise (default: its default, correlated)")
     ap.add_argument("--out", default="benchmarks/out")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dur = SimConfig(scenario=args.scenario, duration_s=args.duration).duration
-    path = out / f"filter_calibration_{args.scenario}_{dur:g}s.jsonl"
+    noise = "" if args.noise in (None, "correlated") else f"_{args.noise}"
+    path = out / f"filter_calibration_{args.scenario}_{dur:g}s{noise}.jsonl"
     done = set()
     if path.exists():
         done = {(r["seed"], r["case"]) for r in map(json.loads, filter(str.strip, path.read_text().splitlines()))}
     for seed in args.seeds:
+        if path.exists():  # another process may have appended since (two can share a list of seeds)
+            done |= {(r["seed"], r["case"]) for r in map(json.loads, filter(str.strip, path.read_text().splitlines()))}
         todo = [c for c in args.cases if (seed, c) not in done]
         if not todo:
             continue
-        s = simulate(SimConfig(scenario=args.scenario, seed=seed, duration_s=args.duration))
+        s = simulate(SimConfig(scenario=args.scenario, seed=seed, duration_s=args.duration,
+                               **({"gnss_noise": args.noise} if args.noise else {})))
         raw = _raw(s)
         for case in todo:
             cfg = _config(case)
@@ -161,7 +183,7 @@ def main() -> int:
                 cfg = cfg.with_terms(contacts=False)
             t0, c0 = time.perf_counter(), time.process_time()
             est = api.estimate(s, cfg)
-            row = {"scenario": args.scenario, "seed": seed, "case": case, "duration_s": float(s.truth.t_s[-1]),
+            row = {"scenario": args.scenario + noise, "seed": seed, "case": case, "duration_s": float(s.truth.t_s[-1]),
                    "raw_h_m": raw, **_metrics(est, s), "wall_s": time.perf_counter() - t0,
                    "cpu_s": time.process_time() - c0}
             print(f"{args.scenario} seed {seed} {case}: raw {raw:.2f}  rmse {row['rmse_h_m']:.2f} (t>=40 s "

@@ -14,7 +14,8 @@ filter models the correlated error (GNSS error states, docs/gnss-error.md) and m
 consistent on the default noise too: ``filter_nees_correlated_markov.json`` / ``.md``.
 ``--set`` passes estimator overrides (e.g. ``filter_calibrate_s=30``; they join the file names);
 instants without a covariance (before the recursion starts at ``filter_calibrate_s``: NaN) are
-left out of the average.
+left out of the average. Resumable: each run is appended to ``filter_nees<tag>_runs.jsonl``
+and not run again; the summary covers the runs there (``--runs`` of them).
 """
 
 from __future__ import annotations
@@ -46,9 +47,21 @@ def main() -> int:
     tag += "".join("_" + o.replace("=", "-").replace(".", "-") for o in args.overrides)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # resumable: each run's NEES series is appended to a jsonl as it finishes, and a run already
+    # there (same duration and window) is not run again
+    runs_path = out / f"filter_nees{tag}_runs.jsonl"
+    done = {}
+    if runs_path.exists():
+        for line in filter(str.strip, runs_path.read_text().splitlines()):
+            r = json.loads(line)
+            if (r["duration_s"], r["window"]) == (args.duration, args.window):
+                done[r["seed"]] = np.array([np.nan if v is None else v for v in r["nees"]])
     nees = []
     with tempfile.TemporaryDirectory() as td:
         for seed in range(args.runs):
+            if seed in done:
+                nees.append(done[seed])
+                continue
             path = Path(td) / f"w{seed}.h5"
             api.save_session(simulate(SimConfig(scenario="walking", seed=100 + seed, gnss_noise=args.noise,
                                                 still_s=10.0, duration_s=args.duration)), path)
@@ -64,7 +77,11 @@ def main() -> int:
             n[ok] = np.einsum("ki,kij,kj->k", e[ok], np.linalg.inv(P[ok]), e[ok])
             nees.append(n)
             print(f"run {seed}: mean NEES {np.nanmean(n):.2f} over {int(ok.sum())} instants", flush=True)
-    N = np.array(nees)  # runs x instants (NaN: no covariance at that instant)
+            with runs_path.open("a") as f:
+                f.write(json.dumps({"seed": seed, "duration_s": args.duration, "window": args.window,
+                                    "nees": [None if not np.isfinite(v) else float(v) for v in n]}) + "\n")
+    m = min(len(v) for v in nees)
+    N = np.array([v[:m] for v in nees])  # runs x instants (NaN: no covariance at that instant)
     keep = np.all(np.isfinite(N), axis=0)
     N = N[:, keep]
     anees = N.mean(axis=0)

@@ -239,3 +239,101 @@ def test_without_fixes_the_heading_gains_no_information_through_walking():
     floor = np.radians(cfg.sigmas.init_heading_deg) / np.sqrt(len(s.imus))
     walking = sig[est.t_s > 7.0].min()
     assert walking > 0.95 * floor, (np.degrees(floor), np.degrees(walking))
+
+
+@pytest.fixture(scope="module")
+def gauge_window():
+    """A three-instant window during walking (contacts only, no fixes) at the initial guess
+    (not a solution: its residuals are not zero), a prior on its first instant linearised at
+    another point (the velocities 0.3 m/s off), and what the elimination needs."""
+    from gnssmocap.estimator.estimate import antenna_lever_arm, initial_priors
+    from gnssmocap.estimator.initial_guess import initial_guess
+    from gnssmocap.estimator.preprocess import PreprocessConfig, preprocess
+    from gnssmocap.estimator.problem import Problem, make_spec
+    from gnssmocap.models.body import BodyDimensions
+
+    s = simulate(SimConfig(scenario="walking", seed=1, still_s=3.0, duration_s=7.0))
+    cfg = api.EstimatorConfig(solver="filter").with_terms(gnss_position=False, gnss_velocity=False)
+    pre = preprocess(s, PreprocessConfig(use_given_contacts=False))
+    dims = BodyDimensions.from_height(s.subject.height_m)
+    seg = {n: s.imus[n].segment for n in pre.sensors}
+    spec = make_spec(seg, "full", 3, cfg, False, None, arrival_prior=True)
+    prob = Problem(spec)
+    prob.set_lever_arm(antenna_lever_arm(s, pre, spec, cfg))
+    priors, p0 = initial_priors(pre, spec, cfg, prob._lever_S)
+    k0 = 45  # 4.5 s: walking
+    x = initial_guess(pre, spec, prob.layout, dims, p0, prob._lever_S, True, k0=k0)
+    L = prob.layout
+    rng = np.random.default_rng(5)
+    z_bar = np.concatenate([x[L.step_idx(0)], x[np.concatenate([L.idx(n, "ba") for n in L.sensors])]])
+    for i in range(len(L.sensors)):
+        z_bar[13 * i + 3 : 13 * i + 6] += 0.3 * rng.normal(size=3)
+    return prob, pre, cfg, dims, k0, priors, x, z_bar
+
+
+def _gauge_prior(prob, z_bar, gauge_info):
+    """A prior (x-space) at z_bar with information 1e4 on every tangent direction but the
+    gauge directions, and ``gauge_info`` (3x3) along them."""
+    from gnssmocap.estimator.elimination import error_map, gauge_directions
+
+    L = prob.layout
+    ns = len(L.sensors)
+    n0 = 12 * ns + L.extra_step
+    n = n0 + 3 * ns
+    U = np.zeros((n, 3))
+    U[:n0] = gauge_directions(L, z_bar, np.zeros(3))
+    Ui = U @ np.linalg.inv(U.T @ U)
+    Lam = 1e4 * (np.eye(n) - Ui @ U.T) + Ui @ gauge_info @ Ui.T
+    P = error_map(z_bar, ns, L.extra_step)
+    return z_bar, np.zeros(len(z_bar)), P.T @ Lam @ P
+
+
+def test_first_estimate_jacobians_add_no_information_along_the_unobserved_directions(gauge_window):
+    """Without fixes nothing observes a turn of the whole body about the vertical or a
+    horizontal shift. Eliminating an instant whose prior was linearised elsewhere must not give
+    the next instant more information along them than the prior had (Loewner order, in the
+    three together): the plain linearisation does (the prior's null directions are not the
+    current ones, and the Gauss-Newton information of turning residuals is |z x r|^2), the
+    first-estimate Jacobians with the observability constraint do not."""
+    from gnssmocap.estimator.elimination import StepLinearization, gauge_information
+    from gnssmocap.estimator.filter import first_estimate_point
+
+    prob, pre, cfg, dims, k0, priors, x, z_bar = gauge_window
+    G_in = np.diag([365.0, 0.25, 0.25])  # the initial priors': 8 deg on 7 sensors, 2 m
+    prior = _gauge_prior(prob, z_bar, G_in)
+    assert np.allclose(gauge_information(prob.layout, prior), G_in, rtol=1e-6)
+    p = prob.parameters(pre, cfg, dims, k0=k0, init_prior=priors, arrival=prior)
+    W = np.diag(1.0 / np.sqrt(np.diag(G_in)))
+
+    def ratio(**kw):
+        lin = StepLinearization(prob, x, p, [0], **kw)
+        G_out = gauge_information(prob.layout, lin.eliminate(0, lin.own_prior()))
+        return float(np.linalg.eigvalsh(W @ G_out @ W).max())
+
+    x_fe = first_estimate_point(prob.layout, x, {0: z_bar})
+    consistent = ratio(jacobian_at=x_fe, observability_constraint=True)
+    plain = ratio()
+    # (1e-3: round-off of a Schur complement whose other directions are ~1e10 stiffer; 8e-5 measured)
+    assert consistent < 1.0 + 1e-3, consistent
+    assert plain > 2.0, plain  # what the filter did before (would fail with the fix)
+    # either half alone leaves part of it: the prior's point, or the turning residuals
+    halves = ratio(jacobian_at=x_fe), ratio(observability_constraint=True)
+    assert min(halves) > 1.0 + 1e-2, halves
+
+
+@pytest.mark.slow
+def test_without_fixes_the_arrival_keeps_the_priors_information_on_heading_and_position():
+    """Contacts only, through the start of walking: with first-estimate Jacobians and the
+    observability constraint, the filter's arrival chain holds no more information on the
+    whole body's turn and horizontal shift than the first arrival (the initial priors):
+    ``stats.extra["arrival_gauge"]["max_ratio"]`` (measured 1.001; the plain linearisation
+    28.6 on this walk, its heading information 365 -> 10,300 /rad^2), and the reported heading
+    sigma stays at the priors'."""
+    s = simulate(SimConfig(scenario="walking", seed=1, still_s=5.0, duration_s=14.0))
+    cfg = api.EstimatorConfig(solver="filter", filter_first_estimates=True, filter_observability_constraint=True)
+    est = api.estimate(s, cfg.with_terms(gnss_position=False, gnss_velocity=False))
+    g = est.stats.extra["arrival_gauge"]
+    assert g["max_ratio"] < 1.01, g
+    sig = np.sqrt(est.covariance["pelvis_heading_var_rad2"])
+    floor = np.radians(cfg.sigmas.init_heading_deg) / np.sqrt(len(s.imus))
+    assert sig[est.t_s > 7.0].min() > 0.95 * floor

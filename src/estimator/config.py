@@ -364,6 +364,21 @@ class EstimatorConfig:
     #: initial-orientation prior) observe. False: the plain linearisation, whose spurious heading
     #: information at the start of walking took the filter 15 deg off (docs/gnss-error.md)
     filter_heading_transport: bool = False
+    #: first-estimate Jacobians (FEJ) in the filter's marginalisations: the instant eliminated
+    #: with a prior (the arrival chain's first instant, the covariance recursion's previous
+    #: one) is linearised at that prior's own linearisation point, its first estimate, instead
+    #: of at the window's current solution (``filter.first_estimate_point``). Every factor is
+    #: invariant under a turn of the whole body about the vertical and a horizontal shift at
+    #: *any* point, so linearised at the point where the prior's null directions were taken they
+    #: add no information along them: the arrival prior keeps the heading and horizontal
+    #: information the priors and fixes gave (docs/filter.md, "Heading")
+    filter_first_estimates: bool = False
+    #: the observability constraint in the filter's marginalisations: the Jacobians of the
+    #: factors whose cost is invariant under that turn and shift (all but the fixes and the
+    #: initial priors) are projected to vanish along them
+    #: (``elimination.GAUGE_INVARIANT_STAGES``): their Gauss-Newton information there,
+    #: |z x r|^2 with r the (turning) residual, is spurious wherever the residuals are not zero
+    filter_observability_constraint: bool = False
     #: the stance-height prior in the filter (its node form: each stance against the filter's
     #: own estimate of the previous one, held fixed). Off by default: that estimate is taken as
     #: a measurement, and the filter's pelvis covariance becomes overconfident (NEES ~9e4 against

@@ -84,6 +84,24 @@ def marginal_information(Lam: np.ndarray, A0: np.ndarray, n0: int, g: np.ndarray
     return Lm, gm
 
 
+#: the stages whose residuals are equivariant under a turn of the whole body about the vertical
+#: and a horizontal shift (gravity vertical, nothing earth-fixed but the fixes and the initial
+#: priors): their cost is invariant, so at any point their exact Hessian has no curvature along
+#: ``gauge_directions``; their Gauss-Newton information J^T J there is |z x r|^2 (the residual r
+#: turns with the body), spurious wherever r is not zero. ``observability_constraint`` removes it.
+#: The hard constraints (joints) are projected as well, against the eliminated instant's
+#: directions alone: at c = 0 their Jacobian has that null space already, but a window that
+#: stopped at its iteration limit leaves c ~ 1e-4 m, and A U = z x c != 0 then keeps the
+#: eliminated instant from following the turn, at the constraint's stiffness (measured: a
+#: contacts-only walk's arrival gained 0.1-0.7 % heading information per step from it).
+#: Stages not named here (the fixes, the initial position and orientation priors, the arrival)
+#: keep their information along those directions.
+GAUGE_INVARIANT_STAGES = frozenset({
+    "dynamics", "gyro_bias_walk", "gyro_bias_prior", "velocity_prior", "acc_bias_prior", "joints", "hinge", "hip_range",
+    "contacts", "stance_tilt", "stance_height", "stance_samples", "gnss_error_markov", "gnss_error_prior",
+})
+
+
 class StepLinearization:
     """The factors of some instants of a window solved at ``x``, linearised once.
 
@@ -99,13 +117,25 @@ class StepLinearization:
     direction carried onto the current estimate's (``transport_heading``; the filter's module
     docstring, "Heading"), so that a prior linearised at another estimate adds no information on
     the heading that nothing but the fixes and the initial priors observes.
+    ``observability_constraint``: the Jacobians of the gauge-invariant cost stages
+    (``GAUGE_INVARIANT_STAGES``) and of the hard constraints are projected so that they vanish
+    along ``gauge_directions`` of both instants (the constraints: of instant j), J <- J (I - U (U^T U)^-1 U^T), the smallest
+    change (Frobenius) that gives them the null space their cost has (the
+    observability-constrained EKF's modification: Huang, Mourikis & Roumeliotis 2010; Hesch et
+    al. 2014). ``jacobian_at`` (x-space, like x): the point of the Jacobians and tangent maps,
+    the residuals staying at x (first-estimate Jacobians, the filter's
+    ``filter_first_estimates``).
     """
 
     def __init__(self, problem, x: np.ndarray, p: np.ndarray, steps, first_window: bool = False, reverse: bool = False,
-                 heading_transport: bool = False):
+                 heading_transport: bool = False, observability_constraint: bool = False, jacobian_at=None):
         nlp, L = problem.nlp, problem.layout
         self.layout, self.x, self.p, self.reverse = L, x, p, reverse
+        # first-estimate Jacobians: the Jacobians (and the tangent maps) at ``jacobian_at``,
+        # the residuals at x
+        self.xj = x if jacobian_at is None else np.asarray(jacobian_at, float)
         self.heading_transport = heading_transport
+        self.observability_constraint = observability_constraint
         self.ns = len(L.sensors)
         self.step = S = L.per_step
         self.idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
@@ -153,7 +183,10 @@ class StepLinearization:
         # one batched evaluation per stage; per stage the rows grouped by instant, their
         # x-space columns among (x_j, x_i, ba)
         self._parts = []
-        for st, vi, val, jac in nlp.linearize(x, p, select):
+        lins = list(nlp.linearize(self.xj, p, select))
+        if jacobian_at is not None:  # the residuals at x
+            lins = [(st, vi, val, jac) for (st, vi, _, jac), (_, _, val, _) in zip(lins, nlp.linearize(x, p, select))]
+        for st, vi, val, jac in lins:
             stp = step_of[st.name]
             if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
                 sw = np.sqrt(irls_weight(st, val, p[st.par_idx[select[st.name], -1]]))
@@ -164,7 +197,8 @@ class StepLinearization:
             order = np.argsort(stp, kind="stable")
             bounds = np.searchsorted(stp[order], np.arange(n + 1))
             repeats = vi.shape[1] > 1 and bool(np.any(np.diff(np.sort(vi, axis=1), axis=1) == 0))
-            self._parts.append((st.kind, order, bounds, col, val, jac, nb, repeats))
+            inv = observability_constraint and st.name in GAUGE_INVARIANT_STAGES
+            self._parts.append((st.kind, order, bounds, col, val, jac, nb, repeats, inv))
         qoff = np.array([L._field_off[(s, "q")] for s in L.sensors])
         qx = set(np.concatenate([qoff, qoff + S]).tolist())  # quaternion starts among the columns
         t_of = -np.ones(self.n_cols, dtype=np.int64)
@@ -196,7 +230,7 @@ class StepLinearization:
         """T (n_cols x n_tan): tangent perturbations onto the columns (x_j, x_i, ba)."""
         T = np.zeros((self.n_cols, self.n_tan))
         T[self._plain, self._plain_t] = 1.0
-        x, S = self.x, self.step
+        x, S = self.xj, self.step
         for c, t in self._q_blocks:
             k = j if c < S else i
             if 0 <= k < self.layout.n_inst:
@@ -212,7 +246,10 @@ class StepLinearization:
         JtJ = np.zeros((self.n_cols, self.n_cols))
         Jtr = np.zeros(self.n_cols)
         A_rows = []
-        for kind, order, bounds, col, val, jac, nb, repeats in self._parts:
+        oc = self.observability_constraint
+        JtJ_inv = np.zeros((self.n_cols, self.n_cols)) if oc else JtJ  # the gauge-invariant stages'
+        Jtr_inv = np.zeros(self.n_cols) if oc else Jtr
+        for kind, order, bounds, col, val, jac, nb, repeats, inv in self._parts:
             r = order[bounds[j] : bounds[j + 1]]
             if not neighbour:
                 r = r[~nb[r]]
@@ -228,6 +265,9 @@ class StepLinearization:
             B = B.reshape(m * n_out, self.n_cols)
             if kind == "constraint":
                 A_rows.append(B)
+            elif inv:
+                JtJ_inv += B.T @ B
+                Jtr_inv += B.T @ val[r].ravel()
             else:
                 JtJ += B.T @ B
                 Jtr += B.T @ val[r].ravel()
@@ -245,12 +285,32 @@ class StepLinearization:
             ti = np.r_[0 : self.n0, self.n0 + self.n0 : self.n_tan]
             T = T[np.ix_(zi, ti)]
             JtJ, Jtr, A = JtJ[np.ix_(zi, zi)], Jtr[zi], A[:, zi]
+            if oc:
+                JtJ_inv, Jtr_inv = JtJ_inv[np.ix_(zi, zi)], Jtr_inv[zi]
         Lam, grad = T.T @ JtJ @ T, T.T @ Jtr
+        A = A @ T
+        if oc:
+            Pi = self._gauge_projector(j, i if neighbour else None, T.shape[1])
+            TP = T @ Pi
+            Lam, grad = Lam + TP.T @ JtJ_inv @ TP, grad + TP.T @ Jtr_inv
+            if len(A):  # the hard constraints (on x_j alone): against instant j's directions
+                A = A @ self._gauge_projector(j, None, T.shape[1])
         if transport:
             Ta = T[zi] if neighbour else T
             dL, dg = self._transported_prior(j, prior, Ta)
             Lam, grad = Lam + dL, grad + dg
-        return Lam, grad, A @ T
+        return Lam, grad, A
+
+    def _gauge_projector(self, j: int, i, n: int) -> np.ndarray:
+        """I - U (U^T U)^-1 U^T on the tangent space of (x_j[, x_i], ba), U the
+        ``gauge_directions`` of instant j (and i) at the Jacobians' point (about the origin of L: the span of
+        the three does not depend on the turn's centre)."""
+        L, x = self.layout, self.xj
+        U = np.zeros((n, 3))
+        U[: self.n0] = gauge_directions(L, x[L.step_idx(j)], np.zeros(3))
+        if i is not None:
+            U[self.n0 : 2 * self.n0] = gauge_directions(L, x[L.step_idx(i)], np.zeros(3))
+        return np.eye(n) - U @ np.linalg.solve(U.T @ U, U.T)
 
     def _transported_prior(self, j: int, prior, Ta: np.ndarray):
         """The prior ``(z_bar, g, H)`` (x-space over (x_j, ba)) in the tangent coordinates of
@@ -318,6 +378,42 @@ def heading_direction(layout, z: np.ndarray, centre: np.ndarray | None = None) -
         u[r + 3 : r + 6] = np.cross(zh, z[o + 3 : o + 6])
         u[r + 6 : r + 9] = R.T @ zh
     return u
+
+
+def gauge_directions(layout, z: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:
+    """The directions (tangent space of the instant state z, as ``heading_direction``; n x 3)
+    that nothing but the GNSS fixes and the initial priors observe: the turn of the whole body
+    about the vertical through ``centre`` (rad; ``heading_direction``), and the shift of every
+    sensor's position by 1 m east and north (velocities, orientations, biases and the GNSS
+    error unchanged)."""
+    U = np.zeros((12 * len(layout.sensors) + layout.extra_step, 3))
+    U[:, 0] = heading_direction(layout, z, centre)
+    for i in range(len(layout.sensors)):
+        U[12 * i, 1] = U[12 * i + 1, 2] = 1.0
+    return U
+
+
+def gauge_information(layout, prior, centre: np.ndarray | None = None) -> np.ndarray:
+    """3x3 information of a prior ``(z_bar, g, H)`` (x-space over (x_i, ba), as ``eliminate``
+    returns it) along ``gauge_directions`` at its own point z_bar, about ``centre``: rows and
+    columns (heading, in 1/rad^2; east, north, in 1/m^2). Without fixes no factor observes these
+    directions, so along a filter's arrival chain it must stay at what the initial priors gave
+    (the first arrival's); more is spurious information from the linearisation."""
+    zb, _, H = prior
+    ns, S = len(layout.sensors), layout.per_step
+    n_t = 12 * ns + layout.extra_step
+    T = np.zeros((len(zb), n_t + len(zb) - S))  # tangent -> x-space at z_bar (quaternions: right perturbations)
+    for i in range(ns):
+        o, r = 13 * i, 12 * i
+        T[o : o + 6, r : r + 6] = np.eye(6)
+        T[o + 6 : o + 10, r + 6 : r + 9] = quat_tangent(quat_normalize(zb[o + 6 : o + 10]))
+        T[o + 10 : o + 13, r + 9 : r + 12] = np.eye(3)
+    T[13 * ns :, 12 * ns :] = np.eye(len(zb) - 13 * ns)
+    U = np.zeros((T.shape[1], 3))
+    U[:n_t] = gauge_directions(layout, zb, np.zeros(3) if centre is None else centre)
+    TU = T @ U
+    G = TU.T @ H @ TU
+    return 0.5 * (G + G.T)
 
 
 def transport_heading(B: np.ndarray, u_prior: np.ndarray, u_now: np.ndarray) -> np.ndarray:

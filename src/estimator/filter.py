@@ -63,8 +63,8 @@ import numpy as np
 
 from gnssmocap.estimator import interrupt
 
-from gnssmocap.estimator.elimination import (StepLinearization, error_map, heading_direction,  # noqa: F401 (re-exported)
-                                             marginal_information, quat_tangent, transport_heading)
+from gnssmocap.estimator.elimination import (StepLinearization, error_map, gauge_information,  # noqa: F401 (re-exported)
+                                             heading_direction, marginal_information, quat_tangent, transport_heading)
 from gnssmocap.estimator.estimate import (Estimate, antenna_lever_arm, gnss_gate, gnss_residuals, initial_priors,
                                           make_estimate, prepare_problem)
 from gnssmocap.estimator.problem import gnss_error_params, gnss_white_sigmas
@@ -101,6 +101,68 @@ def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior, heading_
 def _prior_at(lin: StepLinearization, j: int, prior):
     """The prior on (x_j, ba): the given one, else the window's own arrival prior at j = 0."""
     return prior if prior is not None or j != 0 else lin.own_prior()
+
+
+def gauge_summary(gauge: list, t_s: np.ndarray) -> dict:
+    """The arrival chain's information along the unobserved directions (``gauge_information``:
+    heading, east, north) against the first arrival's, which holds the initial priors only
+    (with ``filter_calibrate_s``: the calibration's start). ``max_ratio``: the largest
+    eigenvalue of G_ref^-1/2 G_k G_ref^-1/2 over the steps (1 = no more information than the
+    reference in any combination of the three; without fixes, more is spurious), at
+    ``max_ratio_t_s``; ``heading_per_rad2``: the first and the largest heading entry."""
+    if not gauge:
+        return {}
+    ref = gauge[0][1]
+    w, V = np.linalg.eigh(ref)
+    if w.min() <= 0:
+        return {"reference": ref.tolist()}
+    Wi = (V / np.sqrt(w)) @ V.T
+    ratios = [float(np.linalg.eigvalsh(Wi @ G @ Wi).max()) for _, G in gauge]
+    i = int(np.argmax(ratios))
+    return {"reference": ref.tolist(), "max_ratio": ratios[i], "max_ratio_t_s": float(t_s[gauge[i][0]]),
+            "heading_per_rad2": [float(ref[0, 0]), float(max(G[0, 0] for _, G in gauge))]}
+
+
+def first_estimate_point(layout, x: np.ndarray, at: dict) -> np.ndarray:
+    """The window's solution x with instant j's states (p, v, q, bw, the per-instant extras)
+    replaced by ``at[j]`` (x-space, ``layout.per_step`` values): the linearisation point of
+    the first-estimate Jacobians (module docstring, "Heading")."""
+    x_lin = np.array(x, float, copy=True)
+    for j, z in at.items():
+        x_lin[layout.step_idx(j)] = np.asarray(z, float)[: layout.per_step]
+    return x_lin
+
+
+def first_estimate_linearizations(problem, x, p, prior_a, prior_c, slide: bool, elim_c: list, cov_c: list,
+                                  first_window: bool, heading_transport: bool = False, oc: bool = False):
+    """``(lin, lin_c)``: the step's linearisations with first-estimate Jacobians, ``lin`` for
+    the arrival chain (eliminating instant 0 when ``slide``, at the point of its prior
+    ``prior_a``; None: the first window's own priors, at x) and ``lin_c`` for the covariance
+    recursion (eliminating ``elim_c`` = [j] at ``prior_c``'s point, the covariance at
+    ``cov_c``). One batched linearisation serves both unless one's replaced instant is the
+    other's (instants 0, 1 against j, j + 1): then two."""
+    L = problem.layout
+    at_a = {0: prior_a[0]} if (slide and prior_a is not None) else {}
+    at_c = {elim_c[0]: prior_c[0]} if (elim_c and prior_c is not None) else {}
+    touch_a = {0, 1} if slide else set()
+    touch_c = set(elim_c) | {j + 1 for j in elim_c} | set(cov_c)
+    clash = any(j in touch_c for j in at_a) or any(j in touch_a for j in at_c)
+    if at_a and at_c and set(at_a) == set(at_c):
+        clash = not np.array_equal(np.asarray(at_a[0])[: L.per_step], np.asarray(prior_c[0])[: L.per_step])
+    want_a = [0] if slide else []
+    want_c = sorted(set(elim_c) | set(cov_c))
+    if not clash:
+        want = sorted(set(want_a) | set(want_c))
+        if not want:
+            return None, None
+        lin = StepLinearization(problem, x, p, want, jacobian_at=first_estimate_point(L, x, {**at_a, **at_c}),
+                                first_window=first_window, heading_transport=heading_transport, observability_constraint=oc)
+        return lin, lin
+    lin = (StepLinearization(problem, x, p, want_a, jacobian_at=first_estimate_point(L, x, at_a), first_window=first_window,
+                             heading_transport=heading_transport, observability_constraint=oc) if want_a else None)
+    lin_c = (StepLinearization(problem, x, p, want_c, jacobian_at=first_estimate_point(L, x, at_c), first_window=first_window,
+                               heading_transport=heading_transport, observability_constraint=oc) if want_c else None)
+    return lin, lin_c
 
 
 def pelvis_covariance(cov: np.ndarray, sensors: tuple, q_LS: np.ndarray, mount, sensor: str):
@@ -276,6 +338,9 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     cov_h = np.full(K1, np.nan)
     markov = spec1.gnss_error == "markov"
     ht = cfg.filter_heading_transport
+    fej = cfg.filter_first_estimates
+    oc = cfg.filter_observability_constraint
+    gauge: list = []  # (k, the arrival prior's information along the unobserved directions)
     cov_fix = np.full((K1, 3, 3), np.nan)  # markov: pelvis + GNSS error state (the gate's)
     if markov:
         gm = gnss_error_params(cfg.sigmas, T)
@@ -417,22 +482,32 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         jl = n - 1
         want = ([0] if slide else []) + (([jl - 1] if k > 0 else []) + [jl] if covariance else [])
         clock.mark("bookkeeping")
-        lin = (StepLinearization(prob, x, p, want, first_window=not use_arrival, heading_transport=ht)
-               if want else None)
+        if fej:
+            # first-estimate Jacobians: each instant eliminated with a prior is linearised at
+            # that prior's own point (module docstring, "Heading")
+            pr_c = run_prior if run_prior is not None or jl - 1 != 0 else (arrival if use_arrival else None)
+            lin, lin_c = first_estimate_linearizations(
+                prob, x, p, arrival if (slide and use_arrival) else None, pr_c if (covariance and k > 0) else None,
+                slide, [jl - 1] if covariance and k > 0 else [], [jl] if covariance else [], not use_arrival, ht, oc)
+        else:
+            lin = (StepLinearization(prob, x, p, want, first_window=not use_arrival, heading_transport=ht,
+                                     observability_constraint=oc) if want else None)
+            lin_c = lin
         clock.mark("linearisation")
         # the next window slides: marginalise this window's first state
         if slide:
             arrival = lin.eliminate(0, lin.own_prior())
+            gauge.append((k, gauge_information(prob.layout, arrival)))
         clock.mark("arrival")
         if covariance:
             # a one-step recursion on the filter's own estimates: the prior on x_k from
             # everything before k, then the factors at k (module docstring)
             if k == 1:
-                cov0 = covariance_at(prob, x, p, 0, None, ht)
+                cov0 = StepLinearization(prob, x, p, [0], heading_transport=ht, observability_constraint=oc).covariance(0, None)
                 cov_p[0], cov_h[0] = pelvis_covariance(cov0, sensors, st[cov_sensor]["q"][0], pre.mounts[cov_sensor], cov_sensor)
             if k > 0:
-                run_prior = lin.eliminate(jl - 1, _prior_at(lin, jl - 1, run_prior))
-            cov = lin.covariance(jl, run_prior)
+                run_prior = lin_c.eliminate(jl - 1, _prior_at(lin_c, jl - 1, run_prior))
+            cov = lin_c.covariance(jl, run_prior)
             cpos, hvar = pelvis_covariance(cov, sensors, st[cov_sensor]["q"][-1], pre.mounts[cov_sensor], cov_sensor)
             if markov:
                 cov_fix[k] = fix_covariance(cov, sensors, st[cov_sensor]["q"][-1], pre.mounts[cov_sensor], cov_sensor)
@@ -488,7 +563,8 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         build_s=build_s,
         extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad,
                "median_iterations": float(np.median(iters[k_begin:])) if K1 > k_begin else float("nan"),
-               "step_breakdown": clock.summary(max(Lw + 1, k_begin), K1)},
+               "step_breakdown": clock.summary(max(Lw + 1, k_begin), K1),
+               "arrival_gauge": gauge_summary(gauge, pre.t_s)},
     )
     if codegen is not None:
         stats.extra["codegen"] = {"built": cg_built, "problems": len(cache)}
