@@ -11,8 +11,10 @@ default) and per case: ``filter`` (the default filter), ``calN`` (the filter wit
 transport; joined as in ``cal30_markov_ht``). Metrics: pelvis
 horizontal RMSE over the whole session and over t >= 40 s (every case's causal part for
 N <= 40), pelvis heading RMSE, the raw fixes' horizontal RMSE against the true antenna, wall
-and CPU (process) time of the estimate, steps not converged, and the calibrated lengths' errors
-against the truth. Each (seed, case) is appended to ``filter_calibration_<scenario>_<D>s.jsonl``
+and CPU (process) time of the estimate, steps not converged, the calibrated lengths' errors
+against the truth, and the session's GNSS-error bound for the filter, offset only and with the
+heading unknown too (``gnss_bound.py``; ``filter_calibration_bounds.json``, ``--bounds-only``
+computes just those). Each (seed, case) is appended to ``filter_calibration_<scenario>_<D>s.jsonl``
 as it finishes and skipped when the command runs again (resumable); ``filter_calibration.md``
 summarises every jsonl. Nothing is asserted.
 """
@@ -103,7 +105,26 @@ def _raw(s) -> float:
     return float(np.sqrt(np.mean(np.sum(err[:, :2] ** 2, 1))))
 
 
-def summary(rows: list[dict]) -> str:
+def _bounds(s) -> dict:
+    """The GNSS-error bound of the session for the filter (causal): offset only and with the
+    heading unknown too (``gnss_bound.bound_rmse`` / ``bound_rmse_heading``, the simulator's
+    tau and sigma), m."""
+    from gnssmocap.sim.config import GnssModel
+
+    model = GnssModel()
+    t, e = gnss_bound.session_error(s)
+    track = np.array([np.interp(t, s.truth.t_s, s.truth.segments["pelvis"].p_L[:, i]) for i in range(2)]).T
+    b = gnss_bound.bound_rmse(e[:, :2], t, model.sigma_hor_m, model.tau_pos_s)
+    bh = gnss_bound.bound_rmse_heading(e[:, :2], t, track, model.sigma_hor_m, model.tau_pos_s)
+    return {"offset_m": b["filter_m"], "heading_m": bh["filter_m"], "smoother_offset_m": b["smoother_m"],
+            "smoother_heading_m": bh["smoother_m"]}
+
+
+def _bounds_path(out: Path) -> Path:
+    return out / "filter_calibration_bounds.json"
+
+
+def summary(rows: list[dict], bounds: dict | None = None) -> str:
     md = ["# The filter with body calibration (filter_calibrate_s)", "",
           "Pelvis horizontal RMSE (m) over the whole session / over t >= 40 s, heading RMSE (deg); raw = the fixes "
           "against the true antenna (whole session). Written by benchmarks/filter_calibration.py.", ""]
@@ -114,17 +135,23 @@ def summary(rows: list[dict]) -> str:
         cases = sorted({r["case"] for r in rs}, key=lambda c: (c != "filter", not c.startswith("cal"), c))
         by = {(r["seed"], r["case"]): r for r in rs}
         raw = {r["seed"]: r["raw_h_m"] for r in rs}
-        md += [f"## {scen}, {dur} s", "", "| seed | raw | " + " | ".join(cases) + " |", "|---" * (2 + len(cases)) + "|"]
+        bd = (bounds or {}).get(f"{scen} {dur}", {})
+        bnd = {sd: bd.get(str(sd)) for sd in seeds}
+        md += [f"## {scen}, {dur} s", "", "| seed | raw | bound filter offset / heading | " + " | ".join(cases) + " |",
+               "|---" * (3 + len(cases)) + "|"]
         for sd in seeds:
             cells = []
             for c in cases:
                 r = by.get((sd, c))
                 cells.append("-" if r is None else f"{r['rmse_h_m']:.2f} / {r['rmse_h_tail_m']:.2f}, {r['heading_deg']:.2f}°"
                              + ("" if r["converged"] else " (nc)"))
-            md.append(f"| {sd} | {raw[sd]:.2f} | " + " | ".join(cells) + " |")
-        md += ["", "| case | seeds | RMSE median / worst | / raw median / worst | below raw | tail median / worst | "
+            b = bnd[sd]
+            md.append(f"| {sd} | {raw[sd]:.2f} | " + ("-" if b is None else f"{b['offset_m']:.2f} / {b['heading_m']:.2f}")
+                      + " | " + " | ".join(cells) + " |")
+        md += ["", "| case | seeds | RMSE median / worst | / raw median / worst | below raw | / bound offset median / worst | "
+               "/ bound heading median / worst | tail median / worst | "
                "heading median / worst (deg) | not converged | wall s median | CPU s median | CPU / filter's (median) |",
-               "|---" * 11 + "|"]
+               "|---" * 13 + "|"]
         for c in cases:
             cr = [by[(sd, c)] for sd in seeds if (sd, c) in by]
             if not cr:
@@ -134,8 +161,12 @@ def summary(rows: list[dict]) -> str:
             tl = np.array([r["rmse_h_tail_m"] for r in cr])
             hd = np.array([r["heading_deg"] for r in cr])
             ratio = [r["cpu_s"] / by[(r["seed"], "filter")]["cpu_s"] for r in cr if (r["seed"], "filter") in by]
+            def vs(key):
+                x = np.array([r["rmse_h_m"] / bnd[r["seed"]][key] for r in cr if bnd.get(r["seed"])])
+                return f"{np.median(x):.2f} / {x.max():.2f}" if len(x) else "-"
             md.append(f"| {c} | {len(cr)} | {np.median(v):.2f} / {v.max():.2f} | {np.median(q):.2f} / {q.max():.2f} | "
-                      f"{int(np.sum(q < 1))}/{len(cr)} | {np.median(tl):.2f} / {tl.max():.2f} | "
+                      f"{int(np.sum(q < 1))}/{len(cr)} | {vs('offset_m')} | {vs('heading_m')} | "
+                      f"{np.median(tl):.2f} / {tl.max():.2f} | "
                       f"{np.median(hd):.2f} / {hd.max():.2f} | {sum(not r['converged'] for r in cr)} | "
                       f"{np.median([r['wall_s'] for r in cr]):.0f} | {np.median([r['cpu_s'] for r in cr]):.0f} | "
                       f"{np.median(ratio) if ratio else float('nan'):.2f} |")
@@ -159,6 +190,7 @@ def main() -> int:
     ap.add_argument("--noise", choices=("correlated", "white"), default=None,
                     help="the simulator's GNSS noise (default: its default, correlated)")
     ap.add_argument("--out", default="benchmarks/out")
+    ap.add_argument("--bounds-only", action="store_true", help="only the sessions' GNSS-error bounds (no estimates)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -169,14 +201,20 @@ def main() -> int:
     if path.exists():
         done = {(r["seed"], r["case"]) for r in map(json.loads, filter(str.strip, path.read_text().splitlines()))}
     for seed in args.seeds:
-        if path.exists():  # another process may have appended since (two can share a list of seeds)
+        if path.exists() and not args.bounds_only:  # another process may have appended since (two can share a list of seeds)
             done |= {(r["seed"], r["case"]) for r in map(json.loads, filter(str.strip, path.read_text().splitlines()))}
         todo = [c for c in args.cases if (seed, c) not in done]
-        if not todo:
+        if not todo and not args.bounds_only:
             continue
         s = simulate(SimConfig(scenario=args.scenario, seed=seed, duration_s=args.duration,
                                **({"gnss_noise": args.noise} if args.noise else {})))
         raw = _raw(s)
+        bp = _bounds_path(out)
+        allb = json.loads(bp.read_text()) if bp.exists() else {}
+        allb.setdefault(f"{args.scenario + noise} {round(dur)}", {})[str(seed)] = _bounds(s)
+        bp.write_text(json.dumps(allb, indent=1))
+        if args.bounds_only:
+            continue
         for case in todo:
             cfg = _config(case)
             if args.scenario == "biking":
@@ -194,7 +232,8 @@ def main() -> int:
     rows = []
     for p in sorted(out.glob("filter_calibration_*.jsonl")):
         rows += [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
-    (out / "filter_calibration.md").write_text(summary(rows))
+    bp = _bounds_path(out)
+    (out / "filter_calibration.md").write_text(summary(rows, json.loads(bp.read_text()) if bp.exists() else None))
     return 0
 
 

@@ -287,30 +287,38 @@ class StepLinearization:
             JtJ, Jtr, A = JtJ[np.ix_(zi, zi)], Jtr[zi], A[:, zi]
             if oc:
                 JtJ_inv, Jtr_inv = JtJ_inv[np.ix_(zi, zi)], Jtr_inv[zi]
-        Lam, grad = T.T @ JtJ @ T, T.T @ Jtr
         A = A @ T
         if oc:
-            Pi = self._gauge_projector(j, i if neighbour else None, T.shape[1])
-            TP = T @ Pi
-            Lam, grad = Lam + TP.T @ JtJ_inv @ TP, grad + TP.T @ Jtr_inv
+            # Pi^T M Pi with Pi = I - U W, W = (U^T U)^-1 U^T, M = T^T JtJ_inv T, as rank-3
+            # updates of the one product T^T (JtJ + JtJ_inv) T
+            U, W = self._gauge_basis(j, i if neighbour else None, T.shape[1])
+            Lam, grad = T.T @ (JtJ + JtJ_inv) @ T, T.T @ (Jtr + Jtr_inv)
+            MU = T.T @ (JtJ_inv @ (T @ U))
+            C = MU @ W
+            Lam = Lam - C - C.T + W.T @ (U.T @ MU) @ W
+            grad = grad - W.T @ (U.T @ (T.T @ Jtr_inv))
             if len(A):  # the hard constraints (on x_j alone): against instant j's directions
-                A = A @ self._gauge_projector(j, None, T.shape[1])
+                Uj, Wj = self._gauge_basis(j, None, T.shape[1])
+                A = A - (A @ Uj) @ Wj
+        else:
+            Lam, grad = T.T @ JtJ @ T, T.T @ Jtr
         if transport:
             Ta = T[zi] if neighbour else T
             dL, dg = self._transported_prior(j, prior, Ta)
             Lam, grad = Lam + dL, grad + dg
         return Lam, grad, A
 
-    def _gauge_projector(self, j: int, i, n: int) -> np.ndarray:
-        """I - U (U^T U)^-1 U^T on the tangent space of (x_j[, x_i], ba), U the
-        ``gauge_directions`` of instant j (and i) at the Jacobians' point (about the origin of L: the span of
-        the three does not depend on the turn's centre)."""
+    def _gauge_basis(self, j: int, i, n: int):
+        """``(U, W)``: U (n x 3) the ``gauge_directions`` of instant j (and i) at the Jacobians'
+        point in the tangent space of (x_j[, x_i], ba), W = (U^T U)^-1 U^T, so that
+        I - U W projects them out (about the origin of L: the span of the three does not depend
+        on the turn's centre)."""
         L, x = self.layout, self.xj
         U = np.zeros((n, 3))
         U[: self.n0] = gauge_directions(L, x[L.step_idx(j)], np.zeros(3))
         if i is not None:
             U[self.n0 : 2 * self.n0] = gauge_directions(L, x[L.step_idx(i)], np.zeros(3))
-        return np.eye(n) - U @ np.linalg.solve(U.T @ U, U.T)
+        return U, np.linalg.solve(U.T @ U, U.T)
 
     def _transported_prior(self, j: int, prior, Ta: np.ndarray):
         """The prior ``(z_bar, g, H)`` (x-space over (x_j, ba)) in the tangent coordinates of

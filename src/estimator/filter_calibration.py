@@ -133,8 +133,11 @@ def run_calibrated_filter(session, pre, cfg, dims, set_name, sensor_segments, ch
     prob2, x2, p2 = keep2["problem"], keep2["x"], keep2["p"]
     # 3. the filter's priors at K_T from that solution
     s0 = k_T - Lw  # the first window's first instant
+    # (one solution for the whole chain: every instant is linearised at its only estimate, so the
+    # first-estimate Jacobians are these; the observability constraint applies as configured)
     lin = StepLinearization(prob2, x2, p2, range(k_T - 1), first_window=True,
-                            heading_transport=cfg.filter_heading_transport)
+                            heading_transport=cfg.filter_heading_transport,
+                            observability_constraint=cfg.filter_observability_constraint)
     prior = lin.own_prior()
     arrival = None
     for j in range(k_T - 1):
