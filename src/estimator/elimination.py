@@ -376,15 +376,17 @@ def heading_direction(layout, z: np.ndarray, centre: np.ndarray | None = None) -
     priors is invariant under that turn (gravity is vertical), so without those the heading is
     unobservable and no linearisation of the other terms may carry information along u."""
     ns = len(layout.sensors)
-    zh = np.array([0.0, 0.0, 1.0])
     u = np.zeros(12 * ns + layout.extra_step)
     c = z[0:3] if centre is None else np.asarray(centre, float)
-    for i in range(ns):
-        o, r = 13 * i, 12 * i
-        R = quat_to_matrix(quat_normalize(z[o + 6 : o + 10]))
-        u[r : r + 3] = np.cross(zh, z[o : o + 3] - c)
-        u[r + 3 : r + 6] = np.cross(zh, z[o + 3 : o + 6])
-        u[r + 6 : r + 9] = R.T @ zh
+    S = np.asarray(z[: 13 * ns], float).reshape(ns, 13)
+    q = S[:, 6:10] / np.linalg.norm(S[:, 6:10], axis=1, keepdims=True)
+    w, x, y, zq = q.T
+    U = u[: 12 * ns].reshape(ns, 12)  # a view: per sensor dp, dv, dtheta, dbw
+    d = S[:, 0:3] - c
+    U[:, 0], U[:, 1] = -d[:, 1], d[:, 0]  # z_L x (p - centre)
+    U[:, 3], U[:, 4] = -S[:, 4], S[:, 3]  # z_L x v
+    # R^T z_L: the third row of R(q)
+    U[:, 6], U[:, 7], U[:, 8] = 2 * (x * zq - w * y), 2 * (y * zq + w * x), 1 - 2 * (x * x + y * y)
     return u
 
 
