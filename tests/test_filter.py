@@ -337,3 +337,19 @@ def test_without_fixes_the_arrival_keeps_the_priors_information_on_heading_and_p
     sig = np.sqrt(est.covariance["pelvis_heading_var_rad2"])
     floor = np.radians(cfg.sigmas.init_heading_deg) / np.sqrt(len(s.imus))
     assert sig[est.t_s > 7.0].min() > 0.95 * floor
+
+
+@pytest.mark.parametrize("window", [1, 2])
+def test_first_estimates_on_short_windows(window):
+    """Windows of one and two steps, where the arrival chain's and the covariance recursion's
+    eliminated instants meet (window 1: both eliminate instant 0 at the same point, one
+    linearisation; window 2: the covariance's eliminated instant is the arrival's neighbour,
+    two): without fixes the arrival keeps the priors' information on heading and position
+    (measured 1.012 / 1.003; the plain linearisation 81 / 75 on this walk. The ~1 % is a rise over a
+    few steps of walking, not traced)."""
+    s = simulate(SimConfig(scenario="walking", seed=2, still_s=3.0, duration_s=7.0))
+    cfg = api.EstimatorConfig(solver="filter", window=window, filter_first_estimates=True,
+                              filter_observability_constraint=True).with_terms(gnss_position=False, gnss_velocity=False)
+    est = api.estimate(s, cfg)
+    assert est.stats.extra["arrival_gauge"]["max_ratio"] < 1.05, est.stats.extra["arrival_gauge"]
+    assert np.all(np.isfinite(est.covariance["pelvis_heading_var_rad2"][1:]))
