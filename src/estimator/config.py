@@ -362,7 +362,10 @@ class EstimatorConfig:
     #: current estimate's (``filter.transport_heading``): a prior linearised at an earlier
     #: estimate then adds no information on the heading, which only the fixes (and the
     #: initial-orientation prior) observe. False: the plain linearisation, whose spurious heading
-    #: information at the start of walking took the filter 15 deg off (docs/gnss-error.md)
+    #: information at the start of walking took the filter 15 deg off (docs/gnss-error.md).
+    #: The transport itself creates horizontal-position information (the turn about the origin
+    #: of L and the shift are coupled); ``filter_first_estimates`` with
+    #: ``filter_observability_constraint`` removes both without it (docs/filter.md, "Heading")
     filter_heading_transport: bool = False
     #: first-estimate Jacobians (FEJ) in the filter's marginalisations: the instant eliminated
     #: with a prior (the arrival chain's first instant, the covariance recursion's previous
