@@ -51,7 +51,23 @@ unobservable direction: the prior then gives exactly its own heading information
 initial prior's and the fixes', whatever the two linearisation points. The turn is about one
 vertical axis for every step, the origin of L: about each instant's own position, the two
 instants of a marginalisation would differ by a translation, which the position information
-prices, and the spurious information came back.
+prices, and the spurious information came back. The transport, though, creates
+horizontal-position information (the turn about the origin and the shift are coupled, and the
+rank-one correction leaves the shift's change out: 0.25 -> 789 /m^2 in one elimination).
+
+The principled form removes both sources of the spurious information, for the heading and the
+horizontal position together (``elimination.gauge_directions``):
+
+- ``filter_first_estimates`` (first-estimate Jacobians): an instant eliminated with a prior is
+  linearised at that prior's own point (``first_estimate_point``; the residuals stay at the
+  current solution), so the prior's null directions and the factors' are taken at one point;
+- ``filter_observability_constraint``: the Jacobians of the invariant terms are projected to
+  vanish along those directions (``elimination.GAUGE_INVARIANT_STAGES``), since their
+  Gauss-Newton information there, |z x r|^2 of a residual r that turns with the body, is not
+  zero where the residuals are not.
+
+With both, an elimination gives the next instant no more information along them than its prior
+had; ``stats.extra["arrival_gauge"]`` records the arrival chain's (``gauge_summary``).
 """
 
 from __future__ import annotations
