@@ -25,7 +25,8 @@ import numpy as np
 from gnssmocap import api
 from gnssmocap.sim import SimConfig, simulate
 
-SETTINGS = {"clipped": [], "exact-final": ["solver_options.stance_height_hessian=exact-final"]}
+SETTINGS = {"clipped": ["solver_options.stance_height_hessian=clipped"],
+            "exact-final": ["solver_options.stance_height_hessian=exact-final"]}
 KEYS = ("pelvis_rmse_h_m", "heading_rmse_deg", "knee_flex_rmse_deg", "hip_flex_rmse_deg")
 
 

@@ -68,3 +68,38 @@ def test_exact_final_reaches_the_clipped_optimum():
     assert new.stats.cost <= ref.stats.cost * (1 + 1e-6)
     dp = max(float(np.abs(ref.sensors[k].p_L - new.sensors[k].p_L).max()) for k in ref.sensors)
     assert dp < 1e-3
+
+
+@pytest.mark.slow
+def test_a_failed_exact_pass_is_solved_again_clipped(monkeypatch):
+    """Where the exact (indefinite) curvature cannot finish a pass (a stiff joint penalty ends it
+    in Error_In_Step_Computation), the same pass is solved again with the clipped curvature from
+    the same start: the estimate converges, at the clipped smoother's optimum, and the log says
+    so. The failure is forced here on every exact pass."""
+    from gnssmocap.estimator import solve as S
+
+    s = simulate(SimConfig(scenario="walking", seed=5, still_s=3.0, duration_s=16.0))
+    ref = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=clipped"]),
+                       codegen=False)
+    orig = S.run
+    exact_passes = []
+
+    def run(solver, nlp, *a, **k):
+        out = orig(solver, nlp, *a, **k)
+        if any(st.name == "stance_height" and st.loss == "geman" for st in nlp.stages):
+            exact_passes.append(out[3].iterations)
+            out[3].converged = False
+            out[3].status = "Error_In_Step_Computation"
+        return out
+
+    monkeypatch.setattr(S, "run", run)
+    new = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=exact-final"]),
+                       codegen=False)
+    assert exact_passes, "no pass had the exact Hessian"
+    assert new.converged, new.stats.status
+    assert any("solved again with the clipped one" in line for line in new.log)
+    # the failed pass is counted: the clipped first pass, the exact one, the clipped retry
+    assert len(new.stats.extra["passes"]) >= 3
+    assert new.stats.cost <= ref.stats.cost * (1 + 1e-6)
+    dp = max(float(np.abs(ref.sensors[k].p_L - new.sensors[k].p_L).max()) for k in ref.sensors)
+    assert dp < 1e-3

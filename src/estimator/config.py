@@ -296,7 +296,10 @@ class SolverOptions:
     #: corrections, but a linear tail — the dual infeasibility fell x0.7-0.8 per iteration and
     #: the 320 s walk took 208 iterations), or ``exact-final``: the first pass clipped to
     #: ``stance_height_switch_tol``, then the loss's exact Hessian from there (Newton's
-    #: quadratic convergence near the minimum the clipped start leads to; docs/solver.md)
+    #: quadratic convergence near the minimum the clipped start leads to: ten 80 s walks
+    #: 370 -> 234 iterations at the same optima, a 320 s walk 208 -> 68 at a minimum 5.7e-6
+    #: higher; a pass the exact form cannot finish is solved again clipped). Not the default:
+    #: two slow tests still fail with it (docs/solver.md)
     stance_height_hessian: str = "clipped"
     #: ``exact-final``: the scaled tolerance of the clipped first pass before the exact passes
     stance_height_switch_tol: float = 1e-3

@@ -453,10 +453,12 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         pre.log.append(f"GNSS: the {gnss_loss_final} loss from the least-squares solution (robust.gnss_graduated)")
         spec = replace(spec, gnss_loss=gnss_loss_final)
         rebuild = True
-    if sh_exact and passes[-1].converged:
+    sh_exact_now = sh_exact and passes[-1].converged
+    if sh_exact_now:
         spec = replace(spec, stance_height_hessian="exact")
         rebuild = True
     if rebuild:
+        start = (x, lam_g, lam_x)
         problem, rep = prepare_problem(spec, codegen)
         cg_report.update(rep)
         problem.set_lever_arm(l_S)
@@ -465,6 +467,20 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         solver, cb = new_solver(problem)
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
         loose_first = False
+        if sh_exact_now and not passes[-1].converged and not passes[-1].status.startswith("Maximum"):
+            # the exact (indefinite) curvature can fail where the clipped one does not (a stiff
+            # joint penalty: Error_In_Step_Computation): the same pass again, clipped, from the
+            # same start; an iteration or time limit the user set is kept, not retried
+            pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {passes[-1].status}: "
+                           "the pass solved again with the clipped one (solver_options.stance_height_hessian)")
+            spec = replace(spec, stance_height_hessian="clipped")
+            problem, rep = prepare_problem(spec, codegen)
+            cg_report.update(rep)
+            problem.set_lever_arm(l_S)
+            p = parameters(problem)
+            cb.finish()
+            solver, cb = new_solver(problem)
+            x, lam_g, lam_x, _ = solve(start[0], (start[1], start[2]))
     if loose_first and passes[-1].converged:  # no robust pass: the least-squares one finished at tol
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     # outliers: epochs beyond the chi-square gate at the (robust) solution, judged against
