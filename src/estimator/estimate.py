@@ -457,15 +457,20 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     if sh_exact_now:
         spec = replace(spec, stance_height_hessian="exact")
         rebuild = True
-    if rebuild:
-        start = (x, lam_g, lam_x)
-        problem, rep = prepare_problem(spec, codegen)
+    def solve_rebuilt(spec_new, x_start, lam):
+        """A pass on the problem of ``spec_new`` (assembled, or taken from the cache), warm started."""
+        nonlocal problem, p, solver, cb
+        problem, rep = prepare_problem(spec_new, codegen)
         cg_report.update(rep)
         problem.set_lever_arm(l_S)
         p = parameters(problem)
         cb.finish()
         solver, cb = new_solver(problem)
-        x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
+        return solve(x_start, lam)
+
+    if rebuild:
+        x_from, lam_from = x, (lam_g, lam_x)
+        x, lam_g, lam_x, _ = solve_rebuilt(spec, x_from, lam_from)
         loose_first = False
         if sh_exact_now and not passes[-1].converged and not passes[-1].status.startswith("Maximum"):
             # the exact (indefinite) curvature can fail where the clipped one does not (a stiff
@@ -474,13 +479,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {passes[-1].status}: "
                            "the pass solved again with the clipped one (solver_options.stance_height_hessian)")
             spec = replace(spec, stance_height_hessian="clipped")
-            problem, rep = prepare_problem(spec, codegen)
-            cg_report.update(rep)
-            problem.set_lever_arm(l_S)
-            p = parameters(problem)
-            cb.finish()
-            solver, cb = new_solver(problem)
-            x, lam_g, lam_x, _ = solve(start[0], (start[1], start[2]))
+            x, lam_g, lam_x, _ = solve_rebuilt(spec, x_from, lam_from)
     if loose_first and passes[-1].converged:  # no robust pass: the least-squares one finished at tol
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     # outliers: epochs beyond the chi-square gate at the (robust) solution, judged against
