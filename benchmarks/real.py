@@ -13,7 +13,7 @@ Writes ``real.json`` and ``real.md`` into the output directory:
   400 Hz or at the raw rows-per-span rate (397.4 Hz), the two ways gaitmap reads the file;
   and, on the importer's clock, the foot terms switched off one at a time (``FOOT_VARIANTS``:
   stance-height prior, tilt in stance, contact-point zero velocity with the rolling-foot
-  detector) and all together (the model before them); 3-D, horizontal and vertical apart;
+  detector, the forefoot pivot at the toe tip instead of the ball) and all together (the model before them); 3-D, horizontal and vertical apart;
   gaitmap's RtsKalman (``benchmarks/peers/gaitmap_peer.py`` in its own environment,
   ``bash benchmarks/peers/setup_gaitmap.sh``) on the same four streams, with ``level_walking``
   on and off (marked unavailable when the environment is absent);
@@ -79,6 +79,9 @@ def rows_as_samples(path: Path, rate_hz: float, segment: str = "foot_r") -> ImuS
 FOOT_VARIANTS: dict[str, list[str]] = {
     "default": [],
     "stance-height prior off": ['terms.stance_height="off"'],
+    # the rolling law's forefoot pivot at the toe tip (the model before the ball of the foot)
+    "forefoot pivot at the toe tip": ['terms.forefoot_pivot="toe"'],
+    "forefoot pivot at the toe tip, stance-height prior off": ['terms.forefoot_pivot="toe"', 'terms.stance_height="off"'],
     "tilt in stance off": ['terms.stance_tilt="off"'],
     "sensor-point zero velocity": ['terms.contact_point="sensor"'],
     "constant zero-velocity sigma (no turning part)": ["sigmas.zero_velocity_turn_m=1e-9"],

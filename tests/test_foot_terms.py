@@ -99,6 +99,29 @@ def test_new_residuals_vanish_at_the_truth_of_a_rolling_walk(rolling_walk):
     assert np.abs(_residuals(prob, z, p)["stance_height"]).max() > 1.0
 
 
+def test_forefoot_pivot_at_the_ball_matches_a_foot_rolling_over_its_ball(rolling_walk):
+    """The simulator's rolling foot pivots about the ball of the foot while its heel rises (the
+    metatarsal heads, as a real foot): the rolling law with the ball as the forefoot pivot (the
+    default) leaves the contact residual small at the truth; with the toe tip (the model before
+    it) the residual is several times larger in the push-off instants."""
+    cfg = api.EstimatorConfig(gnss_rule="exact").with_overrides(["sigmas.zero_velocity_turn_m=1e-9"])
+    assert cfg.terms.forefoot_pivot == "ball"
+    dims = BodyDimensions.from_height(rolling_walk.subject.height_m)
+    sole = dims.sole_points()
+    assert sole["heel"][0] < sole["ball"][0] < sole["toe"][0]  # on the sole, between heel and toe
+    assert sole["ball"][0] - sole["heel"][0] == pytest.approx(0.675 * dims.foot_length_m)
+    res = {}
+    for pivot in ("ball", "toe"):
+        prob, x, p, pre = _truth_problem(rolling_walk, cfg.with_terms(forefoot_pivot=pivot))
+        on = np.concatenate([pre.stance[f] for f in prob.spec.feet])
+        res[pivot] = np.linalg.norm(_residuals(prob, x, p)["contacts"], axis=1)[on]
+    # push-off instants: where the two pivots predict different sensor velocities
+    push = res["toe"] > 3.0
+    assert push.sum() >= 4, push.sum()
+    assert np.median(res["ball"][push]) < 0.25 * np.median(res["toe"][push]), (res["ball"][push], res["toe"][push])
+    assert res["ball"].max() < 0.3 * res["toe"].max(), (res["ball"].max(), res["toe"].max())
+
+
 def _foot_track_rmse(est, session, foot="foot_l"):
     tr = session.truth
     idx = np.searchsorted(tr.t_s, est.t_s - 1e-9)
@@ -173,7 +196,7 @@ def test_foot_term_switches_are_validated():
 
     cfg = api.EstimatorConfig()
     assert (cfg.terms.stance_tilt, cfg.terms.stance_height, cfg.terms.contact_point) == ("penalty", "geman", "rolling")
-    for key, bad in (("stance_tilt", "on"), ("stance_height", "gauss"), ("contact_point", "toe")):
+    for key, bad in (("stance_tilt", "on"), ("stance_height", "gauss"), ("contact_point", "toe"), ("forefoot_pivot", "tip")):
         with pytest.raises(InputError):
             cfg.with_overrides([f'terms.{key}="{bad}"'])
     with pytest.raises(InputError):

@@ -95,3 +95,24 @@ def test_foot_bias_about_up_from_the_still_run_closes_the_loop(imported):
     _, d3_old, dh_old = _drift(imported.stream, ["foot_bias_up_from_run=false", "stance.swing_restores_peeled=false"])
     assert dh < 0.07 and d3 < 0.07, (d3, dh)
     assert dh_old > 1.5 * dh, (dh_old, dh)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["short_walk", "long_walk"])
+def test_forefoot_pivot_at_the_ball_removes_most_of_the_height_gain(name):
+    """Without the stance-height prior (no level-floor assumption) the foot's height gain comes
+    from the push-off: a rolling law that pivots the foot about its toe tip while the heel rises
+    puts the pivot too far ahead of the sensor, pins a sensor velocity that is too fast, and the
+    tilt it costs lifts every swing. About the ball of the foot (the default): short +0.084 m,
+    long +0.167 m; about the toe tip +0.158 / +0.463 m (docs/foot-terms.md)."""
+    walk = WALK.with_name(f"{name}.csv")
+    stream = import_imu(walk, "foot_r").stream
+    off = ['terms.stance_height="off"']
+    est, d3, _ = _drift(stream, off)
+    est_toe, d3_toe, _ = _drift(stream, off + ['terms.forefoot_pivot="toe"'])
+    v = est.sensors["foot_r"].p_L[-1, 2] - est.sensors["foot_r"].p_L[0, 2]
+    v_toe = est_toe.sensors["foot_r"].p_L[-1, 2] - est_toe.sensors["foot_r"].p_L[0, 2]
+    assert est.converged and est_toe.converged
+    bound = {"short_walk": 0.11, "long_walk": 0.22}[name]  # measured 0.084 / 0.167 m
+    assert abs(v) < bound and d3 < bound + 0.02, (v, d3)
+    assert v_toe > 1.8 * abs(v), (v_toe, v)

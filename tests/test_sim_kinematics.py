@@ -84,7 +84,7 @@ def test_contact_fractions_and_flight(walking):
     run = _phase_mask(s, "run") & (s.truth.t_s > 72.0)
     assert 0.25 < c[:, walk].mean() < 0.35  # foot flat ~30 % of the walking cycle
     assert 0.12 < c[:, run].mean() < 0.22
-    low = np.min([np.minimum(*_sole_z(s, f).values()) for f in FEET], axis=0)  # lowest sole point of both feet
+    low = np.min([np.min(list(_sole_z(s, f).values()), axis=0) for f in FEET], axis=0)  # lowest sole point of both feet
     assert low[walk].max() < 1e-9  # walking: always a foot on the ground (no flight)
     assert low[run].max() > 0.005  # running: flight phases, both feet off the ground
 

@@ -49,6 +49,11 @@ class Terms:
     contact_point: where the zero velocity of a foot in stance holds: ``rolling`` (default:
         the contact point of a foot rolling heel -> flat -> toe, ``residuals.contact_point_S``)
         or ``sensor`` (the sensor point, the thesis).
+    forefoot_pivot: where the rolling law's foot pivots while its heel is up (push-off):
+        ``ball`` (default: the metatarsal heads, ``body.BALL_FRACTION`` of the foot length from
+        the heel, the anatomical forefoot rocker) or ``toe`` (the foot's distal end, the model
+        before it). On x-io's walks with the stance-height prior off the toe's longer lever
+        drifts up 0.16 / 0.46 m, the ball 0.08 / 0.17 m (docs/foot-terms.md).
     stance_samples: zero velocity at every stance *sample* between two instants, through the
         velocity increments (``residuals.stance_samples_residual``): ``penalty`` (sigma
         ``sigmas.stance_samples_sigma``), ``constraint`` (hard, where the interval has stance
@@ -75,6 +80,7 @@ class Terms:
     stance_tilt: str = "penalty"
     stance_height: str = "geman"
     contact_point: str = "rolling"
+    forefoot_pivot: str = "ball"
     stance_samples: str = "off"
     stance_samples_where: str = "all"
 
@@ -84,6 +90,7 @@ class Terms:
         _choice("terms.stance_tilt", self.stance_tilt, ON_OFF)
         _choice("terms.stance_height", self.stance_height, ("geman", "cauchy", "huber", "off"))
         _choice("terms.contact_point", self.contact_point, ("sensor", "rolling"))
+        _choice("terms.forefoot_pivot", self.forefoot_pivot, ("ball", "toe"))
         _choice("terms.joints", self.joints, JOINT_MODES)
         _choice("terms.hinge", self.hinge, ON_OFF)
         _choice("terms.hip_range", self.hip_range, HIP_RANGE_MODES)

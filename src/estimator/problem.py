@@ -433,7 +433,7 @@ class Problem:
                 st = pre.stance.get(s)
                 flag = np.zeros(n) if st is None else st[ks].astype(float)
                 m = mounts[s]
-                row = np.r_[m.q_BS, m.r_B_m, soles["heel"], soles["toe"], R.CONTACT_SWITCH_PITCH]
+                row = np.r_[m.q_BS, m.r_B_m, soles["heel"], soles[sp.terms.forefoot_pivot], R.CONTACT_SWITCH_PITCH]
                 inc = pre.increments[s]
                 cols = [inc.omega_S[ks], np.broadcast_to(row, (n, len(row))),
                         zero_velocity_sigma(sig, inc.omega_S[ks] - inc.bw_lin)[:, None], flag]
@@ -464,7 +464,7 @@ class Problem:
                         flag &= ~(st[kk] & st[kk + 1])
                 cm = lambda a: np.transpose(a[kk], (0, 2, 1)).reshape(m, 9)  # noqa: E731 (column-major)
                 mt = mounts[s]
-                row = np.r_[mt.q_BS, mt.r_B_m, soles["heel"], soles["toe"], R.CONTACT_SWITCH_PITCH,
+                row = np.r_[mt.q_BS, mt.r_B_m, soles["heel"], soles[sp.terms.forefoot_pivot], R.CONTACT_SWITCH_PITCH,
                             1.0 if sp.terms.contact_point == "rolling" else 0.0]
                 rows.append(np.column_stack([
                     ssm.dv[kk], cm(ssm.J_v_bw), cm(ssm.J_v_ba), np.broadcast_to(inc.bw_lin, (m, 3)),

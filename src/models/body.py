@@ -21,6 +21,14 @@ The hip-joint-centre separation is not one of Winter's ratios; we take 0.10 H (0
 1.80 m), the adult mean of Harrington et al. (J. Biomech. 40, 2007: 0.18 +- 0.02 m).
 The antenna lever arm assumes a head-worn antenna 2 cm above the vertex.
 
+The sole (``BodyDimensions.sole_points``): the heel 0.2 foot lengths behind the ankle, the toe
+(the foot's distal end) 0.8 ahead, at the ankle height below it. The ball of the foot, where
+the forefoot pivots while the heel rises before toe-off (the "forefoot rocker" about the
+metatarsophalangeal joints, Perry & Burnfield, *Gait Analysis: Normal and Pathological
+Function*, 2nd ed., 2010, ch. 3), lies at ``BALL_FRACTION`` = 0.675 of the foot length from the
+heel: the middle of the metatarsal heads' line, which the shoe-last convention puts at 62.5 %
+(fifth metatarsal head) to 72.5 % (first) of the foot length from the heel.
+
 Between-subject spread of each ratio (``RATIO_SD``, relative standard deviation of the
 length at a given stature): the coefficient of variation of length / stature in the public
 data of ANSUR II (Gordon et al., *2012 Anthropometric Survey of U.S. Army Personnel: Methods
@@ -47,6 +55,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+#: the ball of the foot (metatarsal heads) as a fraction of the foot length from the heel
+#: (module docstring): the forefoot rocker's pivot
+BALL_FRACTION = 0.675
 
 SEGMENTS: tuple[str, ...] = (
     "pelvis",
@@ -176,11 +188,14 @@ class BodyDimensions:
         return out
 
     def sole_points(self) -> dict[str, np.ndarray]:
-        """Heel and toe points on the sole, in the foot frame (m)."""
+        """Points on the sole, in the foot frame (m): the heel, the toe (the foot's distal end)
+        and the ball (the metatarsal heads, ``BALL_FRACTION`` of the foot length from the heel:
+        the pivot of the forefoot rocker while the heel rises)."""
         z = -self.ankle_height_m
         return {
             "heel": np.array([-0.2 * self.foot_length_m, 0.0, z]),
             "toe": np.array([0.8 * self.foot_length_m, 0.0, z]),
+            "ball": np.array([(BALL_FRACTION - 0.2) * self.foot_length_m, 0.0, z]),
         }
 
     def antenna_lever_arm(self) -> np.ndarray:

@@ -32,9 +32,13 @@ Swing from footprint A to B over u in [0, 1] (u = normalised time)
 Rolling feet (option ``rolling``, default off)
     The forward glide G runs over the clearance window only, so while the toe (heel) is on the
     ground in the rockers it does not move: the foot rolls heel-strike -> foot-flat -> toe-off
-    about a fixed contact point, and the rockers count as contact. The flat foot rocks by
-    STANCE_ROCK_DEG back on its heel (toe up) and returns, the residual rotation of a real foot
-    in stance. Ground height (``paths.Climb``): footprints sit on the ground, the
+    about a fixed contact point, and the rockers count as contact. The forefoot rocker pivots
+    about the ball of the foot (the metatarsal heads, ``body.BALL_FRACTION``; x_p = ball
+    instead of toe above), as a real foot does while its heel rises: its toes bend there and
+    stay on the ground, which the rigid foot of the model cannot do (its toe point dips below
+    the ground while it pitches about the ball; nothing uses that point's height). The flat
+    foot rocks by STANCE_ROCK_DEG back on its heel (toe up) and returns, the residual rotation
+    of a real foot in stance. Ground height (``paths.Climb``): footprints sit on the ground, the
     ankle moves from one footprint's height to the next within the clearance window.
 Pelvis
     s_p = s(t) - A_fwd sin(4 pi (phi - beta/2))            (forward speed dips at mid-stance)
@@ -364,7 +368,7 @@ class WalkingMotion:
             rock = bump(us) * np.radians(-STANCE_ROCK_DEG)
             theta = theta + J.where(flat & (k > 0), rock, Jet.const(np.zeros(t.shape)))
         sole = dims.sole_points()
-        x_p = np.where(theta.v >= 0.0, sole["toe"][0], sole["heel"][0])
+        x_p = np.where(theta.v >= 0.0, sole["ball" if self.rolling else "toe"][0], sole["heel"][0])
         h_a = dims.ankle_height_m
         st, ct = J.sin(theta), J.cos(theta)
         g = st * x_p - (1.0 - ct) * h_a
