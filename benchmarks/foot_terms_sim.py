@@ -36,6 +36,7 @@ VARIANTS = {
     "before the foot's still-run bias and the restored weight shift": ["foot_bias_up_from_run=false",
                                                                         "stance.swing_restores_peeled=false"],
     "stance samples on": ['terms.stance_samples="penalty"'],
+    "forefoot pivot at the toe tip": ['terms.forefoot_pivot="toe"'],
     "stance samples on, uncovered intervals only": ['terms.stance_samples="penalty"', 'terms.stance_samples_where="uncovered"'],
 }
 KEYS = ("foot_track_rmse_m", "pelvis_rmse_h_m", "heading_rmse_deg", "knee_flex_rmse_deg", "hip_flex_rmse_deg")
