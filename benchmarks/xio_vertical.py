@@ -265,16 +265,19 @@ def ahrs(fusion_python: str, overrides: list[str]) -> None:
         sw = ~still
         wS = st.gyr_S[ok][sw]
         lag = [float(np.sum(d[sw, i] * wS[:, i]) / np.sum(wS[:, i] ** 2)) for i in range(3)]
+        rms = [float(np.degrees(np.std(d[sw, i]))) for i in range(3)]
+        rms_left = [float(np.degrees(np.std(d[sw, i] - lag[i] * wS[:, i]))) for i in range(3)]
         rec = {"mode": "ahrs", "rec": w, "set": overrides, "strides": len(per["toe-off"]),
                "median_deg": {p: np.median(v, axis=0).tolist() for p, v in per.items()},
-               "lag_ms": [-1e3 * x for x in lag]}
+               "lag_ms": [-1e3 * x for x in lag], "swing_rms_deg": rms, "swing_rms_without_lag_deg": rms_left}
         with OUT.open("a") as out:
             out.write(json.dumps(rec) + "\n")
         print(f"{w}: {rec['strides']} strides; x-io's tilt minus ours (deg, sensor x / y / z), median:")
         for p, v in rec["median_deg"].items():
             print(f"  {p:12s} " + " ".join(f"{c:+.2f}" for c in v))
         print("  x-io's attitude leads ours by (ms, per axis, regression on the swing's angular rate): "
-              + " ".join(f"{x:+.2f}" for x in rec["lag_ms"]), flush=True)
+              + " ".join(f"{x:+.2f}" for x in rec["lag_ms"]) + "; swing rms (deg) "
+              + " ".join(f"{a:.2f} -> {b:.2f}" for a, b in zip(rms, rms_left)), flush=True)
 
 
 def main() -> int:
