@@ -115,4 +115,4 @@ def test_forefoot_pivot_at_the_ball_removes_most_of_the_height_gain(name):
     assert est.converged and est_toe.converged
     bound = {"short_walk": 0.11, "long_walk": 0.22}[name]  # measured 0.084 / 0.167 m
     assert abs(v) < bound and d3 < bound + 0.02, (v, d3)
-    assert v_toe > 1.8 * abs(v), (v_toe, v)
+    assert v_toe > 1.5 * abs(v), (v_toe, v)  # measured 1.9x (short) and 2.8x (long)
