@@ -102,9 +102,9 @@ def test_foot_bias_about_up_from_the_still_run_closes_the_loop(imported):
 def test_forefoot_pivot_at_the_ball_removes_most_of_the_height_gain(name):
     """Without the stance-height prior (no level-floor assumption) the foot's height gain comes
     from the push-off: a rolling law that pivots the foot about its toe tip while the heel rises
-    puts the pivot too far ahead of the sensor, pins a sensor velocity that is too fast, and the
-    tilt it costs lifts every swing. About the ball of the foot (the default): short +0.084 m,
-    long +0.167 m; about the toe tip +0.158 / +0.463 m (docs/foot-terms.md)."""
+    puts the pivot too far ahead of the sensor and predicts it rising too fast at the last stance
+    instant, which starts every swing too fast upwards. About the ball of the foot (the default):
+    short +0.084 m, long +0.167 m; about the toe tip +0.158 / +0.463 m (docs/foot-terms.md)."""
     walk = WALK.with_name(f"{name}.csv")
     stream = import_imu(walk, "foot_r").stream
     off = ['terms.stance_height="off"']
