@@ -4,6 +4,7 @@
     python benchmarks/xio_vertical.py closure            # swing velocity closure vs gyro delay
     python benchmarks/xio_vertical.py sim-skew [DELAY_MS] # MAP cost and drift vs delay, simulated
     python benchmarks/xio_vertical.py ahrs --fusion-python PATH   # x-io's AHRS attitude vs ours
+    python benchmarks/xio_vertical.py pivot-path          # how the forefoot pivot moves the height
 
 ``scan``: each SPEC changes the imported stream (importer clock, ``real.import_imu``) or the
 model, then the single-foot smoother runs on short_walk and long_walk (``--set`` overrides, e.g.
@@ -32,6 +33,12 @@ venv V && V/bin/pip install imufusion numpy``; settings of x-io's Gait-Tracking 
 acceleration rejection 10 deg, 5-s timeout) on the same stream; the tilt difference of its
 attitude from ours (ours propagated from each 10-Hz instant with the gyroscope minus the
 estimated bias) at the stride phases, and its regression on the angular rate (a lag).
+
+``pivot-path``: the smoother with the stance-height prior off, forefoot pivot at the ball and
+at the toe tip: their tilt difference at the strides' last stance instants, mid-stances and swing
+instants; the vertical velocity at the last stance instant, the first swing instant and the next
+stance's first instant (medians); the height gained per stride (mid-stance to mid-stance) and
+over the walk, split into the intervals between two stance instants and the others.
 
 Appends JSON lines to ``benchmarks/out/xio_vertical.jsonl``; the table is in docs/foot-terms.md.
 """
@@ -280,10 +287,46 @@ def ahrs(fusion_python: str, overrides: list[str]) -> None:
               + " ".join(f"{a:.2f} -> {b:.2f}" for a, b in zip(rms, rms_left)), flush=True)
 
 
+def pivot_path() -> None:
+    for w in WALKS:
+        st = real.import_imu(real.DEFAULT_DATA / "xio_gait_tracking" / f"{w}.csv", "foot_r").stream
+        E = {pv: api.estimate(Session(imus={"foot_r": st}, subject=Subject(height_m=real.XIO_HEIGHT_M)),
+                              api.EstimatorConfig(sensor_set="single_foot_r").with_overrides(
+                                  ['terms.stance_height="off"', f'terms.forefoot_pivot="{pv}"'])) for pv in ("ball", "toe")}
+        n = len(E["ball"].t_s)
+        a, b = true_runs(E["ball"].stance["foot_r"])
+        runs = [(i, j) for i, j in zip(a, b) if j - i < 20 and j < n - 5]  # walking stances (< 2 s)
+        ends, mids, firsts = [j - 1 for _, j in runs], [(i + j) // 2 for i, j in runs], [i for i, _ in runs][1:]
+        up = {pv: quat_to_matrix(e.sensors["foot_r"].q_L)[:, 2, :] for pv, e in E.items()}
+        d = np.degrees(np.cross(up["toe"], up["ball"]))
+        rec = {"mode": "pivot-path", "rec": w, "strides": len(runs),
+               "tilt_ball_minus_toe_deg": {"last stance": np.median(d[ends], 0).tolist(),
+                                           "mid-stance": np.median(d[mids], 0).tolist(),
+                                           "swing": np.median(d[~E["ball"].stance["foot_r"]], 0).tolist()}}
+        for pv, e in E.items():
+            z, vz, stn = e.sensors["foot_r"].p_L[:, 2], e.sensors["foot_r"].v_L[:, 2], e.stance["foot_r"]
+            dz, both = np.diff(z), stn[:-1] & stn[1:]
+            sl = slice(runs[0][0], ends[-1])
+            rec[pv] = {"v_last_stance_mps": float(np.median(vz[ends])), "v_first_swing_mps": float(np.median(vz[[k + 1 for k in ends]])),
+                       "v_next_first_stance_mps": float(np.median(vz[firsts])), "gain_per_stride_m": float(np.median(np.diff(z[mids]))),
+                       "walk_m": float(z[ends[-1]] - z[runs[0][0]]), "in_stance_intervals_m": float(dz[sl][both[sl]].sum()),
+                       "elsewhere_m": float(dz[sl][~both[sl]].sum())}
+        with OUT.open("a") as out:
+            out.write(json.dumps(rec) + "\n")
+        print(f"{w}: {rec['strides']} strides; tilt ball - toe (deg, S x/y/z): "
+              + "; ".join(f"{k} " + " ".join(f"{c:+.2f}" for c in v) for k, v in rec["tilt_ball_minus_toe_deg"].items()))
+        for pv in E:
+            r = rec[pv]
+            print(f"  {pv}: v_z last stance {r['v_last_stance_mps']:+.3f}, first swing {r['v_first_swing_mps']:+.3f}, next "
+                  f"first stance {r['v_next_first_stance_mps']:+.3f} m/s; gain per stride {1e3 * r['gain_per_stride_m']:.1f} mm; "
+                  f"walk {r['walk_m']:+.3f} m = stance intervals {r['in_stance_intervals_m']:+.3f} + others {r['elsewhere_m']:+.3f}",
+                  flush=True)
+
+
 def main() -> int:
     warnings.simplefilter("ignore")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=("scan", "closure", "sim-skew", "ahrs"))
+    ap.add_argument("mode", choices=("scan", "closure", "sim-skew", "ahrs", "pivot-path"))
     ap.add_argument("arg", nargs="?", default=None)
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--tag", default="")
@@ -296,6 +339,8 @@ def main() -> int:
         closure()
     elif a.mode == "sim-skew":
         sim_skew(float(a.arg or 4.0))
+    elif a.mode == "pivot-path":
+        pivot_path()
     elif not a.fusion_python:
         ap.error("ahrs needs --fusion-python (an interpreter with imufusion)")
     else:
