@@ -39,11 +39,59 @@ def quat_tangent(q: np.ndarray) -> np.ndarray:
     return 0.5 * np.array([[-x, -y, -z], [w, -z, y], [z, w, -x], [-y, x, w]])
 
 
+#: ``quat_tangent`` as a gather: entry (a, b) is _QT_SIGN[a, b] * q[_QT_IDX[a, b]] / 2
+_QT_IDX = np.array([[1, 2, 3], [0, 3, 2], [3, 0, 1], [2, 1, 0]])
+_QT_SIGN = 0.5 * np.array([[-1.0, -1.0, -1.0], [1.0, -1.0, 1.0], [1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]])
+
+
+def quat_tangents(q: np.ndarray) -> np.ndarray:
+    """``quat_tangent`` of each row of q (m, 4): (m, 4, 3)."""
+    return np.asarray(q, float)[:, _QT_IDX] * _QT_SIGN
+
+
 def null_space(A: np.ndarray, n: int) -> np.ndarray:
-    """Orthonormal basis (n x n - rank) of the null space of A (the identity without rows)."""
+    """Orthonormal basis (n x n - rank) of the null space of A (the identity without rows):
+    the last columns of a complete QR of A^T when A has full row rank (the joints' rows, the
+    usual case), else an SVD's (``scipy.linalg.null_space``). The rank is decided as the SVD's
+    (singular values above 1e-10 of the largest), from the singular values of R, which are
+    A's; the two bases span the same space."""
     if A.shape[0] == 0:
         return np.eye(n)
+    r = A.shape[0]
+    if r < n:
+        Q, R = np.linalg.qr(A.T, mode="complete")
+        sv = np.linalg.svd(R[:r], compute_uv=False)
+        if sv.min() > 1e-10 * sv.max():
+            return Q[:, r:]
     return scipy.linalg.null_space(A, rcond=1e-10)
+
+
+#: reciprocal condition number (LAPACK's 1-norm estimate) above which a positive definite block
+#: is inverted through its Cholesky factor: its eigenvalues are then all far above the
+#: pseudo-inverse's cut (1e-12 of the largest; the estimate is within a factor n of the
+#: 2-norm's), so the two agree to round-off; below it the pseudo-inverse is used
+CHOLESKY_RCOND = 1e-9
+
+
+def _cholesky(M: np.ndarray):
+    """Lower Cholesky factor of the symmetric M when it is positive definite and well
+    conditioned (``CHOLESKY_RCOND``), else None."""
+    C, info = scipy.linalg.lapack.dpotrf(M, lower=1, clean=1)
+    if info != 0:
+        return None
+    rc, info = scipy.linalg.lapack.dpocon(C, np.abs(M).sum(axis=0).max(), uplo="L")
+    return C if info == 0 and rc > CHOLESKY_RCOND else None
+
+
+def psd_pinv(M: np.ndarray) -> np.ndarray:
+    """Pseudo-inverse of a symmetric positive semi-definite M (``np.linalg.pinv(M, rcond=1e-12,
+    hermitian=True)``), through its Cholesky factor when that is well conditioned (a
+    twentieth of the eigendecomposition's cost at 105 x 105)."""
+    C = _cholesky(M)
+    if C is None:
+        return np.linalg.pinv(M, rcond=1e-12, hermitian=True)
+    Ci = scipy.linalg.lapack.dtrtri(C, lower=1)[0]
+    return Ci.T @ Ci
 
 
 def error_map(z_bar: np.ndarray, n_sensors: int, n_extra: int = 0) -> np.ndarray:
@@ -73,14 +121,26 @@ def marginal_information(Lam: np.ndarray, A0: np.ndarray, n0: int, g: np.ndarray
     L00 = N.T @ Lam[:n0, :n0] @ N
     L0r = N.T @ Lam[:n0, n0:]
     Lrr = Lam[n0:, n0:]
-    L00_inv = np.linalg.pinv(L00, rcond=1e-12, hermitian=True)
-    Lm = Lrr - L0r.T @ L00_inv @ L0r
+    g0 = None if g is None else N.T @ g[:n0]
+    C = _cholesky(0.5 * (L00 + L00.T))
+    if C is not None:  # L00 = C C^T: L0r^T L00^-1 L0r = X^T X with X = C^-1 L0r
+        X = scipy.linalg.solve_triangular(C, L0r, lower=True)
+        Lm = Lrr - X.T @ X
+        if g is not None:
+            Y = scipy.linalg.solve_triangular(C, g0, lower=True)
+    else:
+        L00_inv = np.linalg.pinv(L00, rcond=1e-12, hermitian=True)
+        Lm = Lrr - L0r.T @ L00_inv @ L0r
     Lm = 0.5 * (Lm + Lm.T)
-    w, V = np.linalg.eigh(Lm)
-    Lm = (V * np.clip(w, 0.0, None)) @ V.T
+    # the projection onto the semi-definite cone changes nothing (beyond round-off) where the
+    # Cholesky factorization proves Lm positive definite: only then is the eigendecomposition
+    # skipped
+    if scipy.linalg.lapack.dpotrf(Lm, lower=1)[1] != 0:
+        w, V = np.linalg.eigh(Lm)
+        Lm = (V * np.clip(w, 0.0, None)) @ V.T
     gm = None
     if g is not None:
-        gm = g[n0:] - L0r.T @ L00_inv @ (N.T @ g[:n0])
+        gm = g[n0:] - (X.T @ Y if C is not None else L0r.T @ L00_inv @ g0)
     return Lm, gm
 
 
@@ -100,6 +160,119 @@ GAUGE_INVARIANT_STAGES = frozenset({
     "dynamics", "gyro_bias_walk", "gyro_bias_prior", "velocity_prior", "acc_bias_prior", "joints", "hinge", "hip_range",
     "contacts", "stance_tilt", "stance_height", "stance_samples", "gnss_error_markov", "gnss_error_prior",
 })
+
+
+def _structure(problem, steps: tuple, first_window: bool, reverse: bool) -> dict:
+    """What ``StepLinearization`` needs that depends on the problem and the eliminated
+    instants alone, computed once per (problem, steps, first_window, reverse) and kept on the
+    problem: the selected rows of each stage (a factor belongs to the instant it touches first,
+    forward; last, ``reverse``; kept when it reaches at most one instant further), per stage
+    the rows grouped by instant and their x-space columns among (x_j, x_i, ba), the quaternion
+    blocks of those columns and the tangent columns of each stage row (``_tangent_rows``)."""
+    cache = problem.__dict__.setdefault("_elimination_structure", {})
+    key = (steps, first_window, reverse)
+    if key in cache:
+        return cache[key]
+    nlp, L = problem.nlp, problem.layout
+    S = L.per_step
+    n_ba = 3 * len(L.sensors)
+    n_cols = 2 * S + n_ba
+    ba0, ba1 = L.ba_off, L.ba_off + n_ba
+    n = L.n_inst
+    wanted = np.zeros(n + 1, dtype=bool)
+    wanted[list(steps)] = True
+    select, step_of = {}, {}
+    dropped = 0
+    start = None  # the window's own prior at the eliminated end (arrival / departure)
+    for st in nlp.stages:
+        if st.name == "quat_norm":
+            continue
+        if st.name in ("arrival", "departure"):
+            if st.name == ("departure" if reverse else "arrival"):
+                start = st
+            continue
+        if st.kind == "constraint" and not np.all(st.lbg == st.ubg):
+            continue
+        if st.kind not in ("cost", "robust", "constraint"):
+            raise InputError(f"the {st.name!r} term cannot be carried by a marginal prior; "
+                             "set smoother_windows.above_s = 0 for the full solve")
+        vi = st.var_idx
+        if np.any(vi >= ba1):
+            raise InputError(f"constant unknowns ({st.name!r}) cannot be carried by a marginal prior; "
+                             "set smoother_windows.above_s = 0 for the full solve")
+        inst = np.where(vi < ba0, vi // S, -1)
+        has = (inst >= 0).any(axis=1)
+        lo = np.where(inst >= 0, inst, np.iinfo(np.int64).max).min(axis=1)
+        hi = inst.max(axis=1)
+        if reverse:
+            stp = np.where(has, hi, -1)
+        else:
+            stp = np.where(has, lo, 0 if first_window else -1)
+        inside = (stp >= 0) & wanted[np.clip(stp, 0, n)]
+        ok = inside & (~has | (hi - lo <= 1))
+        dropped += int(np.sum(inside & has & (hi - lo > 1)))
+        rows = np.flatnonzero(ok)
+        if len(rows):
+            select[st.name] = rows
+            step_of[st.name] = stp[rows]
+    parts = {}
+    for st in nlp.stages:
+        if st.name not in select:
+            continue
+        vi, stp = st.var_idx[select[st.name]], step_of[st.name]
+        rel = np.abs(vi // S - stp[:, None])  # 0: the instant itself, 1: its neighbour
+        col = np.where(vi < ba0, rel * S + vi % S, 2 * S + (vi - ba0))
+        nb = ((vi < ba0) & (rel == 1)).any(axis=1)  # touches the neighbour
+        order = np.argsort(stp, kind="stable")
+        bounds = np.searchsorted(stp[order], np.arange(n + 1))
+        repeats = vi.shape[1] > 1 and bool(np.any(np.diff(np.sort(vi, axis=1), axis=1) == 0))
+        parts[st.name] = (order, bounds, col, nb, repeats)
+    qoff = np.array([L._field_off[(s, "q")] for s in L.sensors])
+    qx = set(np.concatenate([qoff, qoff + S]).tolist())  # quaternion starts among the columns
+    t_of = -np.ones(n_cols, dtype=np.int64)
+    q_blocks = []  # (x column, tangent column) of each quaternion
+    c = t = 0
+    while c < n_cols:
+        if c in qx:
+            q_blocks.append((c, t))
+            c += 4
+            t += 3
+        else:
+            t_of[c] = t
+            c += 1
+            t += 1
+    n_tan = t
+    plain = np.flatnonzero(t_of >= 0)
+    # per stage row: its tangent columns (a quaternion's 4 x-space columns become 3)
+    q_first = -np.ones(n_cols, dtype=np.int64)  # x column -> its quaternion's first column
+    q_t = np.zeros(n_cols, dtype=np.int64)
+    for c, t in q_blocks:
+        q_first[c : c + 4] = c
+        q_t[c : c + 4] = t
+    trows = {}
+    for name, (order, bounds, col, nb, repeats) in parts.items():
+        m, n_z = col.shape
+        isq = q_first[col] >= 0
+        starts = isq & (q_first[col] == col)
+        pat, pat0 = isq[0], starts[0]
+        q_a = np.flatnonzero(pat0)
+        ok = bool(np.all(isq == pat) and np.all(starts == pat0)) and int(pat.sum()) == 4 * len(q_a)
+        for a0 in q_a:
+            ok = ok and a0 + 4 <= n_z and bool(np.all(col[:, a0 : a0 + 4] == col[:, a0 : a0 + 1] + np.arange(4)))
+        if not ok:  # a stage whose quaternions are not contiguous 4-blocks: the dense form
+            trows = None
+            break
+        plain_a = np.flatnonzero(~pat)
+        P = len(plain_a)
+        tcol = np.empty((m, P + 3 * len(q_a)), dtype=np.int64)
+        tcol[:, :P] = t_of[col[:, plain_a]]
+        for b, a0 in enumerate(q_a):
+            tcol[:, P + 3 * b : P + 3 * b + 3] = q_t[col[:, a0]][:, None] + np.arange(3)
+        trows[name] = (plain_a, q_a, tcol, tcol[:, :, None] * n_tan + tcol[:, None, :])
+    out = {"select": select, "dropped": dropped, "start": start, "parts": parts, "q_blocks": q_blocks, "n_tan": n_tan,
+           "plain": plain, "plain_t": t_of[plain], "trows": trows}
+    cache[key] = out
+    return out
 
 
 class StepLinearization:
@@ -141,81 +314,30 @@ class StepLinearization:
         self.idx_ba = np.concatenate([L.idx(s, "ba") for s in L.sensors])
         self.n_cols = 2 * S + len(self.idx_ba)
         self.n0 = 12 * self.ns + L.extra_step  # tangent dimension of one instant
-        ba0, ba1 = L.ba_off, L.ba_off + len(self.idx_ba)
-        n = L.n_inst
         steps = np.unique(np.asarray(list(steps), dtype=np.int64))
-        wanted = np.zeros(n + 1, dtype=bool)
-        wanted[steps] = True
-        select, step_of = {}, {}
-        self.dropped = 0
-        self.start = None  # the window's own prior at the eliminated end (arrival / departure)
-        for st in nlp.stages:
-            if st.name == "quat_norm":
-                continue
-            if st.name in ("arrival", "departure"):
-                if st.name == ("departure" if reverse else "arrival"):
-                    self.start = st
-                continue
-            if st.kind == "constraint" and not np.all(st.lbg == st.ubg):
-                continue
-            if st.kind not in ("cost", "robust", "constraint"):
-                raise InputError(f"the {st.name!r} term cannot be carried by a marginal prior; "
-                                 "set smoother_windows.above_s = 0 for the full solve")
-            vi = st.var_idx
-            if np.any(vi >= ba1):
-                raise InputError(f"constant unknowns ({st.name!r}) cannot be carried by a marginal prior; "
-                                 "set smoother_windows.above_s = 0 for the full solve")
-            inst = np.where(vi < ba0, vi // S, -1)
-            has = (inst >= 0).any(axis=1)
-            lo = np.where(inst >= 0, inst, np.iinfo(np.int64).max).min(axis=1)
-            hi = inst.max(axis=1)
-            if reverse:
-                stp = np.where(has, hi, -1)
-            else:
-                stp = np.where(has, lo, 0 if first_window else -1)
-            inside = (stp >= 0) & wanted[np.clip(stp, 0, n)]
-            ok = inside & (~has | (hi - lo <= 1))
-            self.dropped += int(np.sum(inside & has & (hi - lo > 1)))
-            rows = np.flatnonzero(ok)
-            if len(rows):
-                select[st.name] = rows
-                step_of[st.name] = stp[rows]
+        sc = _structure(problem, tuple(steps.tolist()), bool(first_window), bool(reverse))
+        select = sc["select"]
+        self.dropped, self.start = sc["dropped"], sc["start"]
+        self._q_blocks, self.n_tan, self._plain, self._plain_t = sc["q_blocks"], sc["n_tan"], sc["plain"], sc["plain_t"]
         # one batched evaluation per stage; per stage the rows grouped by instant, their
         # x-space columns among (x_j, x_i, ba)
         self._parts = []
+        self._vi = []  # each part's x-space variable indices
+        self._names = []
+        self._trows = None  # ``_tangent_rows``, built on first use
+        self._trow_static = sc["trows"]
         lins = list(nlp.linearize(self.xj, p, select))
         if jacobian_at is not None:  # the residuals at x
             lins = [(st, vi, val, jac) for (st, vi, _, jac), (_, _, val, _) in zip(lins, nlp.linearize(x, p, select))]
         for st, vi, val, jac in lins:
-            stp = step_of[st.name]
             if st.kind == "robust":  # Gauss-Newton of 1/2 rho(|r|^2): the IRLS weight rho'(s)
                 sw = np.sqrt(irls_weight(st, val, p[st.par_idx[select[st.name], -1]]))
                 val, jac = val * sw[:, None], jac * sw[:, None, None]
-            rel = np.abs(vi // S - stp[:, None])  # 0: the instant itself, 1: its neighbour
-            col = np.where(vi < ba0, rel * S + vi % S, 2 * S + (vi - ba0))
-            nb = ((vi < ba0) & (rel == 1)).any(axis=1)  # touches the neighbour
-            order = np.argsort(stp, kind="stable")
-            bounds = np.searchsorted(stp[order], np.arange(n + 1))
-            repeats = vi.shape[1] > 1 and bool(np.any(np.diff(np.sort(vi, axis=1), axis=1) == 0))
+            order, bounds, col, nb, repeats = sc["parts"][st.name]
             inv = observability_constraint and st.name in GAUGE_INVARIANT_STAGES
             self._parts.append((st.kind, order, bounds, col, val, jac, nb, repeats, inv))
-        qoff = np.array([L._field_off[(s, "q")] for s in L.sensors])
-        qx = set(np.concatenate([qoff, qoff + S]).tolist())  # quaternion starts among the columns
-        t_of = -np.ones(self.n_cols, dtype=np.int64)
-        self._q_blocks = []  # (x column, tangent column) of each quaternion
-        c = t = 0
-        while c < self.n_cols:
-            if c in qx:
-                self._q_blocks.append((c, t))
-                c += 4
-                t += 3
-            else:
-                t_of[c] = t
-                c += 1
-                t += 1
-        self.n_tan = t
-        self._plain = np.flatnonzero(t_of >= 0)
-        self._plain_t = t_of[self._plain]
+            self._vi.append(vi)
+            self._names.append(st.name)
 
     def own_prior(self):
         """The window's own prior at its eliminated end, ``(z_bar, g, H)`` over (x, ba), or None."""
@@ -241,7 +363,110 @@ class StepLinearization:
     def information(self, j: int, prior=None, neighbour: bool = True):
         """``(Lam, g, A)`` of instant j's factors (plus ``prior``, ``(z_bar, g, H)`` in x-space
         over (x_j, ba)) in the tangent space of (x_j, x_i, ba), or of (x_j, ba) without
-        ``neighbour`` (then the factors reaching x_i are left out too)."""
+        ``neighbour`` (then the factors reaching x_i are left out too).
+
+        Assembled from each stage row's own small Gram matrix in the tangent space
+        (``_tangent_rows``: J_t^T J_t over the row's few columns), scattered into Lam; the
+        direct form (``information_dense``) multiplies dense blocks over all columns and maps
+        the sum to the tangent space after, ~10x the arithmetic for the same Lam."""
+        rows = self._tangent_rows()
+        if rows is None:  # a stage whose quaternions are not contiguous 4-blocks
+            return self.information_dense(j, prior, neighbour)
+        nt = self.n_tan
+        oc = self.observability_constraint
+        idx, wts, idx_i, wts_i, g_idx, g_w, g_idx_i, g_w_i, A_rows = [], [], [], [], [], [], [], [], []
+        for kind, order, bounds, nb, inv, tcol, jac_t, val, G, fi, gr in rows:
+            r = order[bounds[j] : bounds[j + 1]]
+            if not neighbour:
+                r = r[~nb[r]]
+            if not len(r):
+                continue
+            if kind == "constraint":
+                m, n_out, n_zt = jac_t[r].shape
+                A = np.zeros((m * n_out, nt))
+                rr = np.broadcast_to(np.arange(m * n_out).reshape(m, n_out, 1), (m, n_out, n_zt))
+                cc = np.broadcast_to(tcol[r][:, None, :], (m, n_out, n_zt))
+                np.add.at(A, (rr, cc), jac_t[r])
+                A_rows.append(A)
+            elif oc and inv:
+                idx_i.append(fi[r].ravel()), wts_i.append(G[r].ravel())
+                g_idx_i.append(tcol[r].ravel()), g_w_i.append(gr[r].ravel())
+            else:
+                idx.append(fi[r].ravel()), wts.append(G[r].ravel())
+                g_idx.append(tcol[r].ravel()), g_w.append(gr[r].ravel())
+
+        def gather(ii, ww, n):
+            if not ii:
+                return np.zeros(n)
+            return np.bincount(np.concatenate(ii), np.concatenate(ww), minlength=n)
+
+        Lam = gather(idx, wts, nt * nt).reshape(nt, nt)
+        grad = gather(g_idx, g_w, nt)
+        A = np.vstack(A_rows) if A_rows else np.zeros((0, nt))
+        zi = np.r_[0 : self.step, 2 * self.step : self.n_cols]  # (x_j, ba) among the x-space columns
+        ti = np.r_[0 : self.n0, 2 * self.n0 : nt]  # (x_j, ba) among the tangent columns
+        transport = prior is not None and self.heading_transport
+        i = j - 1 if self.reverse else j + 1
+        T = self._tangent(j, i) if prior is not None else None
+        if prior is not None and not transport:
+            zb, ga, Ha = prior
+            xz = np.concatenate([self.x[self.layout.step_idx(j)], self.x[self.idx_ba]])
+            Tz = T[np.ix_(zi, ti)]
+            Lam[np.ix_(ti, ti)] += Tz.T @ Ha @ Tz
+            grad[ti] += Tz.T @ (Ha @ (xz - zb) + ga)
+        if oc:
+            M = gather(idx_i, wts_i, nt * nt).reshape(nt, nt)
+            g_inv = gather(g_idx_i, g_w_i, nt)
+        if not neighbour:
+            Lam, grad, A = Lam[np.ix_(ti, ti)], grad[ti], A[:, ti]
+            if oc:
+                M, g_inv = M[np.ix_(ti, ti)], g_inv[ti]
+        if oc:
+            # Pi^T (Lam + M) Pi with Pi = I - U W on the gauge-invariant part M alone, as
+            # rank-3 updates (``information_dense``)
+            U, W = self._gauge_basis(j, i if neighbour else None, Lam.shape[0])
+            MU = M @ U
+            C = MU @ W
+            Lam = Lam + M - C - C.T + W.T @ (U.T @ MU) @ W
+            grad = grad + g_inv - W.T @ (U.T @ g_inv)
+            if len(A):
+                Uj, Wj = self._gauge_basis(j, None, Lam.shape[0])
+                A = A - (A @ Uj) @ Wj
+        if transport:
+            Ta = T[zi] if neighbour else T[np.ix_(zi, ti)]
+            dL, dg = self._transported_prior(j, prior, Ta)
+            Lam, grad = Lam + dL, grad + dg
+        return Lam, grad, A
+
+    def _tangent_rows(self):
+        """Per stage, its selected rows in the tangent space of (x_j, x_i, ba), computed once:
+        ``(kind, order, bounds, nb, inv, tcol, J_t, r, G, flat, g)`` with ``tcol`` (m, n_zt)
+        each row's tangent columns (``_structure``), J_t (m, n_out, n_zt) its Jacobian there
+        (a quaternion's 4 x-space columns through ``quat_tangent`` at the Jacobians' point),
+        the residuals r, G = J_t^T J_t (m, n_zt, n_zt) and its flat positions ``flat`` in the
+        n_tan x n_tan matrix, and g = J_t^T r; None when a stage's quaternions are not
+        contiguous 4-blocks."""
+        if self._trows is not None or self._trow_static is None:
+            return self._trows
+        out = []
+        for (kind, order, bounds, col, val, jac, nb, repeats, inv), vi, st_name in zip(self._parts, self._vi, self._names):
+            plain_a, q_a, tcol, flat = self._trow_static[st_name]
+            m, n_out, _ = jac.shape
+            P = len(plain_a)
+            J_t = np.empty((m, n_out, tcol.shape[1]))
+            J_t[:, :, :P] = jac[:, :, plain_a]
+            for b, a0 in enumerate(q_a):
+                J_t[:, :, P + 3 * b : P + 3 * b + 3] = jac[:, :, a0 : a0 + 4] @ quat_tangents(self.xj[vi[:, a0 : a0 + 4]])
+            Jt_T = J_t.transpose(0, 2, 1)
+            out.append((kind, order, bounds, nb, inv, tcol, J_t, val, Jt_T @ J_t, flat, (Jt_T @ val[:, :, None])[:, :, 0]))
+        self._trows = out
+        return out
+
+    def information_dense(self, j: int, prior=None, neighbour: bool = True):
+        """``information`` in its direct form: every stage's rows as dense x-space blocks,
+        J^T J over all of (x_j, x_i, ba), then the tangent map T^T (J^T J) T. Kept as the
+        reference of ``information`` (equal to round-off, tests/test_filter.py) and for the
+        filter benchmark's before / after."""
         S, x = self.step, self.x
         JtJ = np.zeros((self.n_cols, self.n_cols))
         Jtr = np.zeros(self.n_cols)
@@ -360,7 +585,8 @@ class StepLinearization:
         hard constraints."""
         Lam, _, A = self.information(j, prior, neighbour=False)
         N = null_space(A, Lam.shape[0])
-        return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
+        M = N.T @ Lam @ N
+        return N @ psd_pinv(0.5 * (M + M.T)) @ N.T
 
 
 def heading_direction(layout, z: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:

@@ -84,6 +84,7 @@ from gnssmocap.estimator.elimination import (StepLinearization, error_map, gauge
 from gnssmocap.estimator.estimate import (Estimate, antenna_lever_arm, gnss_gate, gnss_residuals, initial_priors,
                                           make_estimate, prepare_problem)
 from gnssmocap.estimator.problem import gnss_error_params, gnss_white_sigmas
+from gnssmocap.estimator.shifted_parameters import ShiftedParameters
 from gnssmocap.estimator.solve import SolveStats, make_solver
 from gnssmocap.models.frames import GRAVITY_L
 from gnssmocap.models.rotations import quat_mul, quat_normalize, quat_to_matrix, skew
@@ -208,14 +209,18 @@ def fix_covariance(cov: np.ndarray, sensors: tuple, q_LS: np.ndarray, mount, sen
     return J @ S @ J.T
 
 
-def _predict(x_last: dict, inc, k: int, T: float) -> dict:
-    """Strapdown prediction of one sensor's state from instant k to k+1 (eq. 2.4, no noise)."""
+def _predict(x_last: dict, incs: list, k: int, T: float) -> dict:
+    """Strapdown prediction of every sensor's state from instant k to k+1 (eq. 2.4, no noise):
+    ``x_last[f]`` (n_sensors, dim) for f in p, v, q, bw; ``incs`` the sensors' increments."""
     q = quat_normalize(x_last["q"])
     R = quat_to_matrix(q)
+    dp = np.stack([inc.dp[k] for inc in incs])
+    dv = np.stack([inc.dv[k] for inc in incs])
+    dq = np.stack([inc.dq[k] for inc in incs])
     return {
-        "p": x_last["p"] + T * x_last["v"] + R @ inc.dp[k] + 0.5 * T * T * GRAVITY_L,
-        "v": x_last["v"] + R @ inc.dv[k] + T * GRAVITY_L,
-        "q": quat_normalize(quat_mul(q, inc.dq[k])),
+        "p": x_last["p"] + T * x_last["v"] + np.einsum("sij,sj->si", R, dp) + 0.5 * T * T * GRAVITY_L,
+        "v": x_last["v"] + np.einsum("sij,sj->si", R, dv) + T * GRAVITY_L,
+        "q": quat_normalize(quat_mul(q, dq)),
         "bw": x_last["bw"],
     }
 
@@ -247,6 +252,10 @@ def _innovation_chi2(prob, x0, p, local: int, P_pos, gnss, k: int, sigmas=None) 
 #: 36 against 45 ms of CPU for the same 5 iterations, the same solution to 3e-13
 #: (docs/filter.md). The smoother keeps METIS, the better ordering for long horizons.
 FILTER_MUMPS = {"mumps": {"mumps_pivot_order": 0}}
+
+#: steady-state windows move their parameter vector by one instant instead of refilling it
+#: (``shifted_parameters``; the full refill, ``Problem.parameters``, is the reference)
+SHIFT_PARAMETERS = True
 
 
 class StepClock:
@@ -314,6 +323,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     )
     cache: dict = {}
     cg_built: dict = {}
+    shifters: dict = {}  # (n, arrival) -> ShiftedParameters (None: refilled in full)
 
     def get(n: int, arrival: bool):
         key = (n, arrival)
@@ -325,6 +335,9 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
                 cg_built[name] = rep["built"][name]
             prob.set_lever_arm(antenna_lever_arm(session, pre, spec, cfg))
             cache[key] = (prob, make_solver(prob.nlp, sopt, f"filter_{n}_{int(arrival)}"))
+            if arrival and SHIFT_PARAMETERS:
+                sh = ShiftedParameters(prob)
+                shifters[key] = sh if sh.ok else None
         return cache[key]
 
     # The first window is [0, 1]: alone, the first instant's problem (priors and one node) has
@@ -339,6 +352,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     build_s = time.perf_counter() - t_start
 
     sensors = spec1.sensors
+    incs = [pre.increments[sn] for sn in sensors]
     est = {s: {"p": np.zeros((K1, 3)), "v": np.zeros((K1, 3)), "q": np.zeros((K1, 4)), "bw": np.zeros((K1, 3))} for s in sensors}
     ba_out = {s: np.zeros(3) for s in sensors}
     latency = np.zeros(K1)
@@ -364,6 +378,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     x_prev = None
     prev_layout = None
     s_prev = 0
+    p_prev = prob_prev = None  # the previous step's parameter vector and problem
     # chi-square gating of GNSS epochs (robust GNSS): an epoch is tested against the prediction
     # when it arrives at the newest instant (below); a rejected epoch stays out for good
     gate = gnss_gate(cfg)
@@ -430,8 +445,17 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             break
         clock.mark("setup")
         anchors = height_anchor()
-        p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None,
-                            gnss_rejected=rejected, height_anchor=anchors)
+        shifter = shifters.get((n, use_arrival))
+        if shifter is not None and anchors is None and p_prev is not None and prob is prob_prev and s == s_prev + 1:
+            # the steady state: the previous vector moved by one instant (shifted_parameters)
+            if not shifter.has_tail(k):
+                k0c = min(k - 1, K1 - n)
+                shifter.tails(prob.parameters(pre, cfg, dims, k0=k0c, init_prior=priors, arrival=arrival,
+                                              gnss_rejected=rejected), k0c)
+            p = shifter.shift(p_prev, k, arrival)
+        else:
+            p = prob.parameters(pre, cfg, dims, k0=s, init_prior=priors, arrival=arrival if use_arrival else None,
+                                gnss_rejected=rejected, height_anchor=anchors)
         clock.mark("parameters")
         # warm start
         if x_prev is None:
@@ -443,12 +467,11 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             if markov:  # the error state's prediction: its Gauss-Markov mean
                 e_prev = st_prev["extras"]["gnss_err"]
                 states["extras"] = {"gnss_err": np.vstack([e_prev[shift:], (gm_a * e_prev[-1])[None, :]])}
-            for sn in sensors:
+            pred = _predict({f: np.stack([st_prev[sn][f][-1] for sn in sensors]) for f in ("p", "v", "q", "bw")},
+                            incs, k - 1, T)
+            for i, sn in enumerate(sensors):
                 d = st_prev[sn]
-                keep = {f: d[f][shift:] for f in ("p", "v", "q", "bw")}
-                last = {f: d[f][-1] for f in ("p", "v", "q", "bw")}
-                pred = _predict(last, pre.increments[sn], k - 1, T)
-                states[sn] = {f: np.vstack([keep[f], pred[f][None, :]]) for f in ("p", "v", "q", "bw")}
+                states[sn] = {f: np.vstack([d[f][shift:], pred[f][i][None, :]]) for f in ("p", "v", "q", "bw")}
                 states[sn]["ba"] = d["ba"]
             x0 = prob.layout.pack(states)
         clock.mark("warm_start")
@@ -533,6 +556,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         x_prev = x
         prev_layout = prob.layout
         s_prev = s
+        p_prev, prob_prev = p, prob
         latency[k] = 1e3 * (time.perf_counter() - t0)
         clock.mark("bookkeeping")
         if progress and time.perf_counter() - last_print > 0.5:

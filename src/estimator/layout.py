@@ -88,8 +88,14 @@ class Layout:
             return self.ba_off + 3 * i + np.arange(3)
         dim = self._dims[field]
         base = self._field_off[(sensor, field)] + np.arange(dim)
-        if k is None:
-            return np.arange(self.n_inst)[:, None] * self.per_step + base[None, :]
+        if k is None:  # built once per (sensor, field), read-only (the filter asks ~100 times a step)
+            cache = self.__dict__.setdefault("_idx_all", {})
+            ii = cache.get((sensor, field))
+            if ii is None:
+                ii = np.arange(self.n_inst)[:, None] * self.per_step + base[None, :]
+                ii.flags.writeable = False
+                cache[(sensor, field)] = ii
+            return ii
         if not 0 <= k < self.n_inst:
             raise IndexError(f"instant {k} outside 0..{self.n_inst - 1}")
         return k * self.per_step + base
