@@ -352,12 +352,13 @@ class StepLinearization:
         """T (n_cols x n_tan): tangent perturbations onto the columns (x_j, x_i, ba)."""
         T = np.zeros((self.n_cols, self.n_tan))
         T[self._plain, self._plain_t] = 1.0
-        x, S = self.xj, self.step
-        for c, t in self._q_blocks:
-            k = j if c < S else i
-            if 0 <= k < self.layout.n_inst:
-                xc = k * S + c % S
-                T[c : c + 4, t : t + 3] = quat_tangent(x[xc : xc + 4])
+        S = self.step
+        qb = np.asarray(self._q_blocks, dtype=np.int64).reshape(-1, 2)
+        k = np.where(qb[:, 0] < S, j, i)
+        ok = (k >= 0) & (k < self.layout.n_inst)
+        c, t, xc = qb[ok, 0], qb[ok, 1], k[ok] * S + qb[ok, 0] % S
+        Q = quat_tangents(self.xj[xc[:, None] + np.arange(4)])
+        T[c[:, None, None] + np.arange(4)[None, :, None], t[:, None, None] + np.arange(3)[None, None, :]] = Q
         return T
 
     def information(self, j: int, prior=None, neighbour: bool = True):
