@@ -1,6 +1,7 @@
 """Latency and accuracy of the moving-window filter against the smoother.
 
     python benchmarks/filter.py [--out benchmarks/out] [--window 10] [--skip-biking]
+    python benchmarks/filter.py --step-cost [--repeats 2] [--set KEY=VALUE ...]
 
 Writes ``filter.json`` and ``filter.md``: per-step latency (median, p99) on the 7-sensor walking
 session with the given window, and where a step's time goes (wall and CPU of this thread per
@@ -8,6 +9,16 @@ part of the step: parameters, warm start, the solve, the batched linearisation, 
 prior, the covariance recursion; medians and means over the steady-state steps); walking GNSS + contacts pelvis horizontal RMSE of the filter and
 of the smoother (and their ratio, same run); biking (GNSS, no contacts) the difference between
 the filter's and the smoother's pelvis tracks. Seeded; nothing is asserted.
+
+``--step-cost`` measures the step's CPU alone, before and after the step-cost changes, in one
+process, alternating (``--repeats`` rounds): a 30 s walk and a 45 s bike (contacts off),
+seed 11, window 10, code generation as configured. "before" restores, by patching, the full
+refill of the parameter vector (``Problem.parameters``), the elimination's dense form
+(``StepLinearization.information_dense``) and its SVD null spaces, pseudo-inverses and
+semi-definite projection by eigendecomposition (``_before_elimination``); the batched
+strapdown prediction and the layout's index cache stay (~1 ms of the warm start). Writes
+``filter_step_cost.json`` / ``.md``: per part CPU median / mean / p99, the whole step's
+median / p99, iterations, steps not converged, pelvis RMSE and heading RMSE.
 """
 
 from __future__ import annotations
@@ -30,12 +41,111 @@ def _eval(est, session, tmp: Path, name: str) -> dict:
     return api.evaluate(p, truth=session)
 
 
+def _before_marginal_information(Lam, A0, n0, g=None):
+    """``elimination.marginal_information`` before the step-cost changes (SVD, pinv, eigh)."""
+    import scipy.linalg
+
+    N = scipy.linalg.null_space(A0, rcond=1e-10) if A0.shape[0] else np.eye(n0)
+    L00 = N.T @ Lam[:n0, :n0] @ N
+    L0r = N.T @ Lam[:n0, n0:]
+    L00_inv = np.linalg.pinv(L00, rcond=1e-12, hermitian=True)
+    Lm = Lam[n0:, n0:] - L0r.T @ L00_inv @ L0r
+    Lm = 0.5 * (Lm + Lm.T)
+    w, V = np.linalg.eigh(Lm)
+    Lm = (V * np.clip(w, 0.0, None)) @ V.T
+    return Lm, None if g is None else g[n0:] - L0r.T @ L00_inv @ (N.T @ g[:n0])
+
+
+def _before_covariance(self, j, prior=None):
+    import scipy.linalg
+
+    Lam, _, A = self.information(j, prior, neighbour=False)
+    N = scipy.linalg.null_space(A, rcond=1e-10) if A.shape[0] else np.eye(Lam.shape[0])
+    return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
+
+
+class _Before:
+    """The step as it was before the step-cost changes (module docstring), while active."""
+
+    def __enter__(self):
+        from gnssmocap.estimator import elimination as E
+        from gnssmocap.estimator import filter as F
+
+        SL = E.StepLinearization
+        self.saved = (F.SHIFT_PARAMETERS, SL.information, E.marginal_information, SL.covariance)
+        F.SHIFT_PARAMETERS = False
+        SL.information, SL.covariance = SL.information_dense, _before_covariance
+        E.marginal_information = _before_marginal_information
+        return self
+
+    def __exit__(self, *exc):
+        from gnssmocap.estimator import elimination as E
+        from gnssmocap.estimator import filter as F
+
+        F.SHIFT_PARAMETERS, E.StepLinearization.information, E.marginal_information, E.StepLinearization.covariance = self.saved
+        return False
+
+
+def step_cost(args) -> int:
+    """``--step-cost`` (module docstring)."""
+    import contextlib
+    import time
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res: dict = {"window": args.window, "overrides": args.overrides, "runs": []}
+    with tempfile.TemporaryDirectory() as td:
+        sessions = {}
+        for name, sc, dur in (("walk30", "walking", 30.0), ("bike45", "biking", 45.0)):
+            path = Path(td) / f"{name}.h5"
+            api.save_session(simulate(SimConfig(scenario=sc, seed=11, duration_s=dur)), path)
+            sessions[name] = api.load_session(path)
+        for rep in range(args.repeats):
+            for name, s in sessions.items():
+                cfg = api.EstimatorConfig(solver="filter", window=args.window).with_overrides(args.overrides)
+                if name.startswith("bike"):
+                    cfg = cfg.with_terms(contacts=False)
+                for variant in (("before", "after") if rep % 2 == 0 else ("after", "before")):
+                    with _Before() if variant == "before" else contextlib.nullcontext():
+                        c0 = time.process_time()
+                        est = api.estimate(s, cfg)
+                        cpu = time.process_time() - c0
+                    m = _eval(est, s, Path(td), f"{name}_{variant}")
+                    bd = est.stats.extra["step_breakdown"]
+                    row = {"session": name, "variant": variant, "round": rep, "steps": bd["steps"],
+                           "cpu_ms": bd["cpu_ms"], "cpu_p99_ms": bd["cpu_p99_ms"], "cpu_step_ms": bd["cpu_step_ms"],
+                           "process_cpu_s": cpu, "iterations": int(est.stats.iterations),
+                           "steps_not_converged": est.stats.extra["steps_not_converged"],
+                           "pelvis_rmse_h_m": m["pelvis_rmse_h_m"], "heading_rmse_deg": m["heading_rmse_deg"]}
+                    res["runs"].append(row)
+                    print(json.dumps({k: v for k, v in row.items() if k not in ("cpu_ms", "cpu_p99_ms")}), flush=True)
+    (out / "filter_step_cost.json").write_text(json.dumps(res, indent=1, default=float))
+    md = ["# Filter step cost: before / after", "", f"window L = {args.window}, overrides {args.overrides or 'none'}; "
+          "CPU ms of this thread per steady-state step, median / mean (p99), each run", ""]
+    parts = [p_ for p_ in res["runs"][0]["cpu_ms"] if p_ not in ("setup", "gate")]
+    md += ["| session | variant | round | " + " | ".join(parts) + " | step median / p99 | iterations | not conv. | RMSE h (m) | heading (deg) |",
+           "|" + "---|" * (len(parts) + 8)]
+    for r in res["runs"]:
+        cells = [f"{r['cpu_ms'][p_][0]:.2f} / {r['cpu_ms'][p_][1]:.2f} ({r['cpu_p99_ms'][p_]:.1f})" for p_ in parts]
+        md.append(f"| {r['session']} | {r['variant']} | {r['round']} | " + " | ".join(cells)
+                  + f" | {r['cpu_step_ms'][0]:.1f} / {r['cpu_step_ms'][2]:.1f} | {r['iterations']} | {r['steps_not_converged']}"
+                  f" | {r['pelvis_rmse_h_m']:.5f} | {r['heading_rmse_deg']:.5f} |")
+    (out / "filter_step_cost.md").write_text("\n".join(md) + "\n")
+    print(f"wrote {out / 'filter_step_cost.json'} and {out / 'filter_step_cost.md'}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/out")
     ap.add_argument("--window", type=int, default=10)
     ap.add_argument("--skip-biking", action="store_true")
+    ap.add_argument("--step-cost", action="store_true", help="the step's CPU before / after (module docstring)")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], dest="overrides")
     args = ap.parse_args()
+    if args.step_cost:
+        return step_cost(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {"window": args.window}

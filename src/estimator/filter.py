@@ -282,11 +282,19 @@ class StepClock:
 
     def summary(self, first: int, last: int) -> dict:
         """Per part, median and mean over the steps ``first`` .. ``last - 1`` (the steady state
-        after the growing windows): ``{"steps": n, "wall_ms": {part: [median, mean]}, "cpu_ms": ...}``."""
+        after the growing windows): ``{"steps": n, "wall_ms": {part: [median, mean]}, "cpu_ms": ...}``;
+        ``cpu_p99_ms``: per part the 99th percentile; ``cpu_step_ms``: the whole step's CPU
+        (the sum of its parts), [median, mean, p99]."""
+        ok = last > first
+
         def stats(d):
-            return {n: [float(np.median(v[first:last])), float(np.mean(v[first:last]))] if last > first else [np.nan, np.nan]
+            return {n: [float(np.median(v[first:last])), float(np.mean(v[first:last]))] if ok else [np.nan, np.nan]
                     for n, v in d.items()}
-        return {"steps": max(last - first, 0), "wall_ms": stats(self.wall), "cpu_ms": stats(self.cpu)}
+        step = sum(v[first:last] for v in self.cpu.values()) if ok else np.zeros(0)
+        return {"steps": max(last - first, 0), "wall_ms": stats(self.wall), "cpu_ms": stats(self.cpu),
+                "cpu_p99_ms": {n: float(np.percentile(v[first:last], 99)) if ok else np.nan for n, v in self.cpu.items()},
+                "cpu_step_ms": [float(np.median(step)), float(np.mean(step)), float(np.percentile(step, 99))] if ok
+                else [np.nan] * 3}
 
 
 def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None,
