@@ -637,18 +637,17 @@ def gauge_information(layout, prior, centre: np.ndarray | None = None) -> np.nda
     directions, so along a filter's arrival chain it must stay at what the initial priors gave
     (the first arrival's); more is spurious information from the linearisation."""
     zb, _, H = prior
-    ns, S = len(layout.sensors), layout.per_step
-    n_t = 12 * ns + layout.extra_step
-    T = np.zeros((len(zb), n_t + len(zb) - S))  # tangent -> x-space at z_bar (quaternions: right perturbations)
-    for i in range(ns):
-        o, r = 13 * i, 12 * i
-        T[o : o + 6, r : r + 6] = np.eye(6)
-        T[o + 6 : o + 10, r + 6 : r + 9] = quat_tangent(quat_normalize(zb[o + 6 : o + 10]))
-        T[o + 10 : o + 13, r + 9 : r + 12] = np.eye(3)
-    T[13 * ns :, 12 * ns :] = np.eye(len(zb) - 13 * ns)
-    U = np.zeros((T.shape[1], 3))
-    U[:n_t] = gauge_directions(layout, zb, np.zeros(3) if centre is None else centre)
-    TU = T @ U
+    ns = len(layout.sensors)
+    U = gauge_directions(layout, zb, np.zeros(3) if centre is None else centre)  # tangent of the instant
+    # the directions in x-space at z_bar, T U with T the tangent map (quaternions: right
+    # perturbations; p, v, bw, the extras identities; the biases carry none)
+    TU = np.zeros((len(zb), 3))
+    Us = U[: 12 * ns].reshape(ns, 12, 3)
+    TUs = TU[: 13 * ns].reshape(ns, 13, 3)  # a view
+    TUs[:, 0:6] = Us[:, 0:6]
+    TUs[:, 6:10] = quat_tangents(quat_normalize(np.asarray(zb[: 13 * ns], float).reshape(ns, 13)[:, 6:10])) @ Us[:, 6:9]
+    TUs[:, 10:13] = Us[:, 9:12]
+    TU[13 * ns : 13 * ns + layout.extra_step] = U[12 * ns :]
     G = TU.T @ H @ TU
     return 0.5 * (G + G.T)
 
