@@ -9,7 +9,7 @@ import pytest
 from gnssmocap import api
 from gnssmocap.errors import InputError
 from gnssmocap.estimator import estimate as E
-from gnssmocap.estimator.elimination import StepLinearization
+from gnssmocap.estimator.elimination import StepLinearization, null_space
 from gnssmocap.estimator.config import Calibrate, EstimatorConfig, SmootherWindows, SolverOptions
 from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.windowed import marginalize_span, slice_preprocessed, use_windows, window_bounds
@@ -110,7 +110,15 @@ def test_one_linearisation_serves_the_filters_three_eliminations(noise_free):
     for a, b in zip(got, ref):
         np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
     cov, ref = lin.covariance(n - 1, prior), reference_covariance_at(prob, x, p, n - 1, prior)
-    np.testing.assert_allclose(cov, ref, rtol=1e-3, atol=1e-5 * np.abs(ref).max())
+    # round-off in the information moves the covariance by up to eps x its condition number
+    # (here ~3e11 on the directions the pseudo-inverse keeps): two correct computations (another
+    # null-space basis, another BLAS thread count) differ by ~5e-5 of the largest variance
+    Lam, _, A = lin.information(n - 1, prior, neighbour=False)
+    N = null_space(A, Lam.shape[0])
+    w = np.linalg.eigvalsh(0.5 * (N.T @ Lam @ N + (N.T @ Lam @ N).T))
+    kept = w[w > 1e-12 * w.max()]
+    amplified = np.finfo(float).eps * kept.max() / kept.min()
+    np.testing.assert_allclose(cov, ref, rtol=1e-3, atol=10 * amplified * np.abs(ref).max())
 
 
 def test_a_window_that_does_not_converge_makes_the_estimate_not_converged(noise_free, tmp_path):
