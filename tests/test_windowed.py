@@ -3,6 +3,8 @@ reproduce the full solve), the batched seam elimination against the per-instant 
 (tests/reference_elimination.py),
 honest non-convergence, and the refusals."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -151,3 +153,67 @@ def test_sweeps_bring_noisy_windows_to_the_full_solve(tmp_path):
     assert diff[1] > 0.5  # the forward-only fixed-lag smoother is not the full solve
     assert diff[2] < diff[1] / 10
     assert diff[3] < 0.02
+
+
+@pytest.mark.slow
+def test_later_sweeps_resume_each_windows_decisions(monkeypatch):
+    """A later sweep's solve of a window starts from that window's previous solve: the same
+    robust losses and stance-height Hessian, and every GNSS epoch rejected there stays
+    rejected (``run_smoother(resume=)``, ``smoother_windows.resume``); off, every solve starts
+    the passes again."""
+    from gnssmocap.estimator import windowed as W
+
+    s = simulate(SimConfig(ideal_subject=True, scenario="walking", seed=4, still_s=4.0, duration_s=12.0,
+                           gnss_outlier_fraction=0.08))
+    calls = []
+    real = W.run_smoother
+
+    def spy(*a, **k):
+        keep = k["keep"]
+        est = real(*a, **k)
+        calls.append((k["resume"], dict(keep["resume"])))
+        return est
+
+    monkeypatch.setattr(W, "run_smoother", spy)
+    est = api.estimate(s, EstimatorConfig(smoother_windows=SMALL))
+    nw = len(est.stats.extra["windows"])
+    assert len(calls) == nw + 2 * (nw - 1)  # three sweeps
+    assert all(r is None for r, _ in calls[:nw])  # the first sweep decides
+    assert all(r is not None for r, _ in calls[nw:])
+    rejected_somewhere = False
+    # forward then backward then forward: the solves of window w, in order
+    order = list(range(nw)) + list(range(nw - 2, -1, -1)) + list(range(1, nw))
+    last: dict = {}
+    for w, (resume, final) in zip(order, calls):
+        if w in last:
+            prev = last[w]
+            assert resume["contacts_loss"] == prev["contacts_loss"] and resume["gnss_loss"] == prev["gnss_loss"]
+            assert set(prev["gnss_rejected"].tolist()) <= set(final["gnss_rejected"].tolist())
+            assert resume["lam"] is None  # smoother_windows.warm_duals off: the primal point only
+            rejected_somewhere |= len(prev["gnss_rejected"]) > 0
+        last[w] = final
+    assert rejected_somewhere  # the outliers were rejected in a first solve and carried on
+    calls.clear()
+    api.estimate(s, EstimatorConfig(smoother_windows=replace(SMALL, resume="off")))
+    assert len(calls) == nw + 2 * (nw - 1) and all(r is None for r, _ in calls)
+
+
+@pytest.mark.slow
+def test_resumed_sweeps_reach_the_same_estimate(noise_free):
+    """Resuming (primal and dual warm start, the decisions kept) changes where IPOPT starts,
+    not where it ends: the same estimate as starting every solve afresh, to the solver's
+    tolerance."""
+    off = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=replace(SMALL, resume="off")))
+    assert off.converged
+    for sw in (SMALL, replace(SMALL, warm_duals=True)):
+        on = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=sw))
+        assert on.converged
+        d = np.linalg.norm(on.segments["pelvis"].p_L - off.segments["pelvis"].p_L, axis=1)
+        assert d.max() < 1e-5
+
+
+def test_resume_settings_are_checked():
+    with pytest.raises(InputError, match="smoother_windows.resume"):
+        SmootherWindows(resume="sometimes")
+    with pytest.raises(InputError, match="warm_mu_init"):
+        SmootherWindows(warm_mu_init=0.0)

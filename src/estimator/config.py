@@ -344,8 +344,20 @@ class SmootherWindows:
     #: the whole recording; later sweeps refine the seams' linearisation points (1: one forward
     #: sweep, a fixed-lag smoother whose instants see ``overlap_s`` of future data only)
     sweeps: int = 3
+    #: a later sweep's solve of a window resumes from its previous solve: the same robust
+    #: losses, stance-height Hessian and rejected GNSS epochs (one pass instead of the
+    #: least-squares pass and the passes after it) from the previous solution ("on"), or
+    #: starts the passes again from that solution ("off", the behaviour before)
+    resume: str = "on"
+    #: ... and IPOPT warm started from that solve's multipliers too (``warm_start_init_point``,
+    #: the barrier parameter from ``warm_mu_init``); off: the primal point only
+    warm_duals: bool = False
+    warm_mu_init: float = 1e-6
 
     def __post_init__(self) -> None:
+        _choice("smoother_windows.resume", self.resume, ("on", "off"))
+        if not (self.warm_mu_init > 0):
+            raise InputError(f"smoother_windows.warm_mu_init must be > 0, got {self.warm_mu_init}")
         if not (self.above_s >= 0):
             raise InputError(f"smoother_windows.above_s must be >= 0 (0: never windowed), got {self.above_s}")
         if not (self.length_s > 0):

@@ -327,7 +327,7 @@ def prepare_problem(spec, codegen=None):
 
 
 def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None,
-                 arrival=None, departure=None, warm_start=None, keep=None) -> Estimate:
+                 arrival=None, departure=None, warm_start=None, keep=None, resume=None) -> Estimate:
     """The smoother: one solve over the whole recording, then (each only when needed) a pass
     with the robust loss on the zero-velocity updates and a pass without the GNSS outliers.
 
@@ -338,7 +338,16 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     marginal prior ``(z_bar, g, H)`` on its first instant and the biases, in place of the
     initialisation priors), ``departure`` (the same on its last instant, from the instants
     after it), ``warm_start(layout, x0) -> x0`` (the previous window's solution
-    over the overlap) and ``keep`` (a dict that receives the problem, solution and parameters)."""
+    over the overlap) and ``keep`` (a dict that receives the problem, solution and parameters,
+    and under ``"resume"`` what a later solve of the same window resumes from).
+
+    ``resume`` (a later sweep's solve of a window, ``keep["resume"]`` of its previous solve):
+    the passes' decisions already taken there are kept instead of taken again — the robust
+    losses (``contacts_loss``, ``gnss_loss``), the stance-height Hessian, the rejected GNSS
+    epochs (window instants) — so the window is solved in one pass from ``warm_start``'s
+    point, with IPOPT warm started from the previous multipliers ``lam`` (``(lam_g, lam_x)``)
+    when ``smoother_windows.warm_duals`` is on; epochs beyond the gate at that solution are
+    rejected too and the window solved once more."""
     from gnssmocap.estimator.initial_guess import initial_guess
     from gnssmocap.estimator.problem import make_spec, stance_height_pairs
     from gnssmocap.estimator.solve import _Progress, make_solver, run
@@ -362,6 +371,10 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         pre.log.append("GNSS: robust.gnss_graduated skipped: the exported solver has the robust GNSS stage only")
     if gnss_graduated:
         spec = replace(spec, gnss_loss="none")
+    if resume is not None:  # the previous solve's final problem: no least-squares pass first
+        spec = replace(spec, contacts_loss=resume["contacts_loss"], gnss_loss=resume["gnss_loss"],
+                       stance_height_hessian=resume["stance_height_hessian"])
+        gnss_graduated = False
     sh_exact_ok = not isinstance(codegen, ExportedSolver)  # an exported solver has its problem's stages only
     problem, cg_report = prepare_problem(spec, codegen)
     l_S = antenna_lever_arm(session, pre, spec, cfg)
@@ -374,7 +387,9 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         return problem.parameters(pre, cfg, dims, init_prior=priors, gnss_rejected=gnss_rejected,
                                   measured_lengths=measured, arrival=arrival, departure=departure)
 
-    p = parameters(problem)
+    rej_before = (np.zeros(0, dtype=np.int64) if resume is None
+                  else np.asarray(resume["gnss_rejected"], dtype=np.int64))
+    p = parameters(problem, gnss_rejected=set(rej_before.tolist()) if len(rej_before) else None)
     use_gnss = spec.terms.gnss_position and has_gnss
     x0 = initial_guess(pre, spec, problem.layout, dims, p_root0, l_S, use_gnss,
                        inertial=cfg.solver_options.initial_guess == "inertial", sigmas=cfg.sigmas.for_step(pre.T_s))
@@ -415,13 +430,14 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         return out
 
     robust_may_follow = (cfg.robust.contacts == "on" and cfg.robust.loss != "none" and spec.contacts_loss == "none"
-                         and "contacts" in problem.params.names())
+                         and "contacts" in problem.params.names() and resume is None)
     so = cfg.solver_options
     # the stance-height pairs' exact Hessian after a clipped first pass (``stance_height_hessian``):
     # the clipped curvature keeps the first iterations free of inertia corrections and leads to
     # the minimum, the exact one then converges to it without the clipped form's linear tail
     sh_exact = (so.stance_height_hessian == "exact-final" and so.backend == "ipopt" and bool(spec.height_pairs)
-                and spec.terms.stance_height != "off" and spec.stance_height_hessian != "exact" and sh_exact_ok)
+                and spec.terms.stance_height != "off" and spec.stance_height_hessian != "exact" and sh_exact_ok
+                and resume is None)
     loose_tol = max(so.first_pass_tol if robust_may_follow else 0.0, so.stance_height_switch_tol if sh_exact else 0.0)
     if so.backend == "ipopt" and loose_tol > so.tol:
         # the first pass only has to show the zero-velocity outliers / reach the exact Hessian's
@@ -431,6 +447,13 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                         constr_viol_tol=max(so.constr_viol_tol, 1e-6), ipopt={"dual_inf_tol": 1e20, **so.ipopt})
         x, lam_g, lam_x, _ = solve(x0, with_solver=make_solver(problem.nlp, loose, "smoother", callback=cb))
         loose_first = True
+    elif (resume is not None and resume.get("lam") is not None and so.backend == "ipopt" and bounds is None
+          and len(resume["lam"][0]) == problem.nlp.n_g and len(resume["lam"][1]) == problem.nlp.n_x):
+        # IPOPT from the previous solve's primal and dual point (``smoother_windows.warm_duals``)
+        lam0 = resume["lam"]
+        warm = replace(so, ipopt=warm_start_ipopt(cfg.smoother_windows.warm_mu_init) | dict(so.ipopt))
+        x, lam_g, lam_x, _ = solve(x0, lam0, with_solver=make_solver(problem.nlp, warm, "smoother", callback=cb))
+        loose_first = False
     else:
         x, lam_g, lam_x, _ = solve(x0)
         loose_first = False
@@ -486,12 +509,20 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     # their neighbours (no cascade), are removed and the problem solved once more, warm-started
     rej_k, rej_chi, readmitted = (gnss_outliers(problem, x, p, cfg, pre.t_s) if passes[-1].converged
                                   else (np.zeros(0, dtype=np.int64), np.zeros(0), []))
+    if len(rej_before):  # a resumed solve: the epochs rejected before stay rejected, new ones join them
+        new_k, new_chi = rej_k, rej_chi
+        rej_k = np.union1d(rej_before, new_k).astype(np.int64)
+        rej_chi = np.full(len(rej_k), np.nan)  # the earlier epochs' chi-square is the earlier solve's
+        rej_chi[np.searchsorted(rej_k, new_k)] = new_chi
+        n_new = len(new_k)
+    else:
+        n_new = len(rej_k)
     for a, b, m in readmitted:
         pre.log.append(f"GNSS: {m} consecutive epochs [{a:.1f}, {b:.1f}] s beyond the gate, longer than "
                        f"robust.max_reject_s = {cfg.robust.max_reject_s:g} s: readmitted (the trajectory is pulled back "
                        f"to them instead of cut loose)")
-    if len(rej_k):
-        pre.log.append(f"GNSS: {len(rej_k)} epoch(s) beyond the chi-square gate (p = {cfg.robust.gate_prob}) at the "
+    if n_new:
+        pre.log.append(f"GNSS: {n_new} epoch(s) beyond the chi-square gate (p = {cfg.robust.gate_prob}) at the "
                        f"{cfg.robust.loss}-loss solution and against their neighbours: rejected, solved again without them")
         p = parameters(problem, gnss_rejected=set(rej_k.tolist()))
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
@@ -512,11 +543,24 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         pre.log.append(f"GNSS: {len(rej_k)} of {n_applied} epochs rejected, more than robust.max_reject_share = "
                        f"{cfg.robust.max_reject_share:g}: the estimate is not converged")
     if keep is not None:
-        keep.update(problem=problem, x=x, p=p, rejected_k=rej_k)
+        keep.update(problem=problem, x=x, p=p, rejected_k=rej_k,
+                    resume={"contacts_loss": spec.contacts_loss, "gnss_loss": spec.gnss_loss,
+                            "stance_height_hessian": spec.stance_height_hessian, "gnss_rejected": rej_k,
+                            "lam": (np.asarray(lam_g).ravel().copy(), np.asarray(lam_x).ravel().copy())})
     if spec.calibrated:  # body calibration: the estimated lengths and mounts replace the prior ones
         dims, pre.mounts, stats.extra["calibration"] = calibration.apply(problem, x, p, pre, dims, cfg, measured, lam_g)
     return make_estimate("smoother", problem.layout, x, spec, pre, cfg, dims, set_name, sensor_segments, stats,
                          gnss_rejected_k=rej_k, gnss_rejected_chi2=rej_chi, lever_arm_S=np.asarray(l_S, float))
+
+
+def warm_start_ipopt(mu_init: float) -> dict:
+    """IPOPT's options for a start from a previous solution's primal and dual point: its
+    multipliers taken as given (``warm_start_init_point``), the points hardly pushed off the
+    bounds, and the barrier parameter started at ``mu_init`` instead of 0.1, where a cold start
+    from that point would wander off first."""
+    return {"warm_start_init_point": "yes", "mu_init": float(mu_init), "warm_start_bound_push": 1e-9,
+            "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9, "warm_start_slack_bound_frac": 1e-9,
+            "warm_start_mult_bound_push": 1e-9}
 
 
 def _combine_passes(passes, build_s: float, t_start: float) -> SolveStats:

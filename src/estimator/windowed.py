@@ -154,6 +154,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     every: list[SolveStats] = []  # every solve's stats, both sweeps
     state = {"est": None}
 
+    resumes: list = [None] * nw  # what a later solve of each window resumes from (``run_smoother(resume=)``)
+
     def solve(w, arrival, departure, warm, label):
         s, e = bounds[w]
         t0 = time.perf_counter()
@@ -168,7 +170,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         try:
             est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
                                  t_start=t0, codegen=codegen, arrival=arrival, departure=departure, warm_start=warm,
-                                 keep=keep)
+                                 keep=keep, resume=resume_from(w))
         except interrupt.Interrupted as stop:
             pieces = _pieces(bounds, sols, K1, upto=w)
             raise interrupt.Interrupted(stop.signum, _stitch_partial(pieces, stop, s, pre, cfg, dims, set_name,
@@ -185,6 +187,12 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                   f"{st.iterations} iterations  {st.status}  {time.perf_counter() - t0:.1f} s  "
                   f"(eta {el / done[0] * (n_solves - done[0]):.0f} s)", file=sys.stderr, flush=True)
         return est_w, keep
+
+    def resume_from(w):
+        r = resumes[w]
+        if r is None or wc.resume != "on":
+            return None
+        return r if wc.warm_duals else {**r, "lam": None}
 
     def warm_forward(w):
         def warm(layout, x0):
@@ -227,6 +235,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             cached = _cached_keys()
             est_w, keep = solve(w, arrivals[w], departures[w], warm, label)
             sols[w] = (keep["problem"].layout, keep["x"])
+            resumes[w] = keep.get("resume")
             final_stats[w] = est_w.stats
             rejected[w] = np.asarray(keep["rejected_k"]) + bounds[w][0]
             if sweep == 0 and not est_w.stats.converged:
