@@ -2,6 +2,7 @@
 
     python benchmarks/windowed.py [--duration 30] [--seed 5] [--length 12] [--overlap 5] [--sweeps 1,2,3]
     python benchmarks/windowed.py --memory [--horizons 40,80,160]
+    python benchmarks/windowed.py --profile SESSION.h5 [--set smoother_windows.above_s=300 ...]
 
 Compare (``windowed.json`` / ``windowed.md``): one simulated walking session estimated in-process
 with ``smoother_windows.above_s = 0`` (the full solve) and with windows of ``--length`` /
@@ -11,7 +12,11 @@ time and iterations, all from the same run.
 
 ``--memory`` (``memory.json`` / ``memory.md``): for each horizon a child process estimates the
 full solve and reports VmRSS / VmHWM (``/proc/self/status``) after each stage: session loaded,
-preprocessed, problem assembled, solved, result written. Nothing here is asserted.
+preprocessed, problem assembled, solved, result written.
+
+``--profile`` (``windowed_profile.json`` / ``.md``): one estimate of a session in-process, the
+CPU and wall seconds of each window solve's phases (assembly, initial guess, IPOPT passes with
+their iterations, seam priors, stitching). Nothing here is asserted.
 """
 
 from __future__ import annotations
@@ -78,6 +83,64 @@ def memory(horizons, out: Path, tmp: Path) -> None:
     (out / "memory.md").write_text("\n".join(lines) + "\n")
 
 
+def profile(a, out: Path) -> None:
+    """Where a windowed estimate's time goes: CPU (process) and wall seconds of each window
+    solve's phases -- the NLP's assembly (``prepare_problem``: loading or compiling the stage
+    libraries included), the initial guess, each IPOPT pass (iterations), the seam priors
+    (``marginalize_span``), the stitching -- in-process on the session ``--profile``."""
+    from gnssmocap.estimator import estimate as E, initial_guess as IG, solve as S, windowed as W
+
+    log: list = []
+
+    def wrap(mod, name, label, info=None):
+        f = getattr(mod, name)
+
+        def g(*args, **kw):
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = f(*args, **kw)
+            d = {"what": label, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+            if info:
+                d.update(info(r))
+            log.append(d)
+            return r
+        setattr(mod, name, g)
+        return f
+
+    saved = [(E, "prepare_problem", wrap(E, "prepare_problem", "assembly",
+                                         lambda r: {"compile_s": r[1].get("compile_s", 0.0),
+                                                    "compiled": r[1].get("compiled", [])})),
+             (S, "run", wrap(S, "run", "ipopt", lambda r: {"iterations": r[3].iterations, "status": r[3].status})),
+             (W, "marginalize_span", wrap(W, "marginalize_span", "seam prior")),
+             (W, "_stitch", wrap(W, "_stitch", "stitch")),
+             (IG, "initial_guess", wrap(IG, "initial_guess", "initial guess"))]
+    try:
+        s = api.load_session(a.profile)
+        cfg = EstimatorConfig().with_overrides(a.set or [])
+        t0, c0 = time.perf_counter(), time.process_time()
+        est = api.estimate(s, cfg, progress=True)
+        total = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                 "iterations": est.stats.iterations, "status": est.stats.status,
+                 "window_iterations": est.stats.extra.get("window_iterations")}
+    finally:
+        for mod, name, f in saved:
+            setattr(mod, name, f)
+    by = {}
+    for d in log:
+        b = by.setdefault(d["what"], {"calls": 0, "cpu_s": 0.0, "wall_s": 0.0})
+        b["calls"] += 1
+        b["cpu_s"] += d["cpu_s"]
+        b["wall_s"] += d["wall_s"]
+    (out / "windowed_profile.json").write_text(json.dumps({"session": a.profile, "overrides": a.set or [], "log": log,
+                                                           "by_phase": by, "total": total}, indent=1, default=str))
+    lines = [f"{a.profile} {' '.join(a.set or [])}: {total['cpu_s']:.0f} s CPU, {total['wall_s']:.0f} s wall, "
+             f"{total['iterations']} iterations ({total['status']})", "",
+             "| phase | calls | CPU s | share of CPU | wall s |", "|---|---|---|---|---|"]
+    for k, b in by.items():
+        lines.append(f"| {k} | {b['calls']} | {b['cpu_s']:.1f} | {100 * b['cpu_s'] / total['cpu_s']:.0f} % | {b['wall_s']:.1f} |")
+    (out / "windowed_profile.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def compare(a, out: Path, tmp: Path) -> None:
     path = tmp / "walk.h5"
     truth = simulate(SimConfig(scenario="walking", seed=a.seed, duration_s=a.duration))
@@ -99,19 +162,24 @@ def compare(a, out: Path, tmp: Path) -> None:
     rows = [row]
     for n in a.sweeps:
         e, row = run(f"windows-{n}", SmootherWindows(above_s=1.0, length_s=a.length, overlap_s=a.overlap, sweeps=n))
-        d = np.linalg.norm(full.segments["pelvis"].p_L - e.segments["pelvis"].p_L, axis=1)
+        dd = full.segments["pelvis"].p_L - e.segments["pelvis"].p_L
+        d = np.linalg.norm(dd, axis=1)
+        dh, dv = np.linalg.norm(dd[:, :2], axis=1), np.abs(dd[:, 2])
         row.update(sweeps=n, windows=len(e.stats.extra["windows"]), diff_rms_m=float(np.sqrt(np.mean(d * d))),
-                   diff_max_m=float(d.max()))
+                   diff_max_m=float(d.max()), diff_h_rms_m=float(np.sqrt(np.mean(dh * dh))),
+                   diff_v_rms_m=float(np.sqrt(np.mean(dv * dv))))
         rows.append(row)
         print(row, flush=True)
     meta = {"duration_s": a.duration, "seed": a.seed, "length_s": a.length, "overlap_s": a.overlap}
     (out / "windowed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     lines = [f"walking {a.duration:g} s, seed {a.seed}, windows {a.length:g} s / overlap {a.overlap:g} s", "",
-             "| run | sweeps | windows | pelvis diff RMS m | max m | pelvis RMSE h m | iterations | wall s |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| run | sweeps | windows | pelvis diff RMS m | max m | horizontal / vertical RMS m | pelvis RMSE h m | "
+             "iterations | wall s |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['label']} | {r.get('sweeps', '-')} | {r.get('windows', '-')} | "
                      f"{r.get('diff_rms_m', float('nan')):.4f} | {r.get('diff_max_m', float('nan')):.4f} | "
+                     f"{r.get('diff_h_rms_m', float('nan')):.4f} / {r.get('diff_v_rms_m', float('nan')):.4f} | "
                      f"{r['pelvis_rmse_h_m']:.3f} | {r['iterations']} | {r['wall_s']:.1f} |")
     (out / "windowed.md").write_text("\n".join(lines) + "\n")
 
@@ -126,12 +194,17 @@ def main() -> None:
     ap.add_argument("--length", type=float, default=12.0)
     ap.add_argument("--overlap", type=float, default=5.0)
     ap.add_argument("--sweeps", default="1,2,3")
+    ap.add_argument("--profile", metavar="SESSION", help="where a windowed estimate's time goes, on this session")
+    ap.add_argument("--set", action="append", help="a configuration override (with --profile), e.g. "
+                    "smoother_windows.above_s=300")
     a = ap.parse_args()
     a.sweeps = [int(x) for x in a.sweeps.split(",")]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as td:
-        if a.memory:
+        if a.profile:
+            profile(a, out)
+        elif a.memory:
             memory([int(h) for h in a.horizons.split(",")], out, Path(td))
         else:
             compare(a, out, Path(td))
