@@ -217,3 +217,42 @@ def test_resume_settings_are_checked():
         SmootherWindows(resume="sometimes")
     with pytest.raises(InputError, match="warm_mu_init"):
         SmootherWindows(warm_mu_init=0.0)
+
+
+@pytest.mark.slow
+def test_a_resumed_window_whose_exact_pass_fails_is_solved_again_clipped(noise_free, monkeypatch):
+    """A later sweep's window resumed on the exact stance-height Hessian (its previous solve
+    ended on it, ``solver_options.stance_height_hessian = "exact-final"``) that cannot finish is
+    solved again clipped from the same start, as a full solve's exact pass is. Forced here: every
+    resumed solve gets the exact form and every exact pass fails."""
+    from gnssmocap.estimator import solve as S
+    from gnssmocap.estimator import windowed as W
+
+    real_smoother, real_run = W.run_smoother, S.run
+    failed = []
+
+    def smoother(*a, **k):
+        if k.get("resume") is not None:
+            k["resume"] = {**k["resume"], "stance_height_hessian": "exact"}
+        return real_smoother(*a, **k)
+
+    def run(solver, nlp, *a, **k):
+        out = real_run(solver, nlp, *a, **k)
+        if any(st.name == "stance_height" and st.loss == "geman" for st in nlp.stages):
+            failed.append(out[3].iterations)
+            out[3].converged = False
+            out[3].status = "Error_In_Step_Computation"
+        return out
+
+    monkeypatch.setattr(W, "run_smoother", smoother)
+    monkeypatch.setattr(S, "run", run)
+    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL)
+    est = api.estimate(noise_free, cfg)
+    nw = len(est.stats.extra["windows"])
+    assert nw - 1 <= len(failed) <= 2 * (nw - 1)  # the resumed solves' exact passes (windows with stance pairs)
+    assert est.converged, est.stats.status  # each failed pass was solved again, clipped
+    monkeypatch.setattr(W, "run_smoother", real_smoother)
+    monkeypatch.setattr(S, "run", real_run)
+    ref = api.estimate(noise_free, cfg)
+    d = np.linalg.norm(ref.segments["pelvis"].p_L - est.segments["pelvis"].p_L, axis=1)
+    assert d.max() < 1e-4

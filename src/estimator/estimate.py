@@ -491,6 +491,14 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         solver, cb = new_solver(problem)
         return solve(x_start, lam)
 
+    if (resume is not None and spec.stance_height_hessian == "exact" and not passes[-1].converged
+            and not passes[-1].status.startswith("Maximum") and passes[-1].status != "Interrupted"):
+        # a resumed window on the exact stance-height Hessian that cannot finish: solved again
+        # clipped from the same start, as the pass after a clipped one is (below)
+        pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {passes[-1].status}: "
+                       "the pass solved again with the clipped one (solver_options.stance_height_hessian)")
+        spec = replace(spec, stance_height_hessian="clipped")
+        x, lam_g, lam_x, _ = solve_rebuilt(spec, x0, None)
     if rebuild:
         x_from, lam_from = x, (lam_g, lam_x)
         x, lam_g, lam_x, _ = solve_rebuilt(spec, x_from, lam_from)

@@ -18,10 +18,16 @@ Output: instants [s_w, s_{w+1}) come from window w (each with at least ``overlap
 data after it), the last window's to the end; the biases from the last window (which has
 seen all the data through its prior). Same Estimate, same result file.
 
+A later sweep's solve of a window resumes from that window's previous solve
+(``smoother_windows.resume``): its solution as the start, its passes' decisions (robust losses,
+stance-height Hessian, rejected GNSS epochs) kept, so it is one pass (``run_smoother(resume=)``).
+
 What a seam loses (stated, not hidden): factors that reach over more than one step (the
 stance-height prior's stance-to-stance pairs) cannot be carried by a prior on one instant; a
 pair with one end before a seam and the other after it is in the window that holds both, then
-dropped. Constant unknowns other than the biases (body calibration) are refused: their
+dropped. With them goes the feet's level: on a 240 s walk the windows differ from the full
+solve by ~0.5 m vertically (a level per window) and ~1 cm horizontally (docs/solver.md,
+"Hour-long sessions"). Constant unknowns other than the biases (body calibration) are refused: their
 factors touch every instant and the seam prior does not carry them.
 """
 
