@@ -18,10 +18,16 @@ Output: instants [s_w, s_{w+1}) come from window w (each with at least ``overlap
 data after it), the last window's to the end; the biases from the last window (which has
 seen all the data through its prior). Same Estimate, same result file.
 
+A later sweep's solve of a window resumes from that window's previous solve
+(``smoother_windows.resume``): its solution as the start, its passes' decisions (robust losses,
+stance-height Hessian, rejected GNSS epochs) kept, so it is one pass (``run_smoother(resume=)``).
+
 What a seam loses (stated, not hidden): factors that reach over more than one step (the
 stance-height prior's stance-to-stance pairs) cannot be carried by a prior on one instant; a
 pair with one end before a seam and the other after it is in the window that holds both, then
-dropped. Constant unknowns other than the biases (body calibration) are refused: their
+dropped. With them goes the feet's level: on a 240 s walk the windows differ from the full
+solve by ~0.5 m vertically (a level per window) and ~1 cm horizontally (docs/solver.md,
+"Hour-long sessions"). Constant unknowns other than the biases (body calibration) are refused: their
 factors touch every instant and the seam prior does not carry them.
 """
 
@@ -154,6 +160,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     every: list[SolveStats] = []  # every solve's stats, both sweeps
     state = {"est": None}
 
+    resumes: list = [None] * nw  # what a later solve of each window resumes from (``run_smoother(resume=)``)
+
     def solve(w, arrival, departure, warm, label):
         s, e = bounds[w]
         t0 = time.perf_counter()
@@ -168,7 +176,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         try:
             est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
                                  t_start=t0, codegen=codegen, arrival=arrival, departure=departure, warm_start=warm,
-                                 keep=keep)
+                                 keep=keep, resume=resume_from(w))
         except interrupt.Interrupted as stop:
             pieces = _pieces(bounds, sols, K1, upto=w)
             raise interrupt.Interrupted(stop.signum, _stitch_partial(pieces, stop, s, pre, cfg, dims, set_name,
@@ -185,6 +193,12 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                   f"{st.iterations} iterations  {st.status}  {time.perf_counter() - t0:.1f} s  "
                   f"(eta {el / done[0] * (n_solves - done[0]):.0f} s)", file=sys.stderr, flush=True)
         return est_w, keep
+
+    def resume_from(w):
+        r = resumes[w]
+        if r is None or wc.resume != "on":
+            return None
+        return r if wc.warm_duals else {**r, "lam": None}
 
     def warm_forward(w):
         def warm(layout, x0):
@@ -227,6 +241,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             cached = _cached_keys()
             est_w, keep = solve(w, arrivals[w], departures[w], warm, label)
             sols[w] = (keep["problem"].layout, keep["x"])
+            resumes[w] = keep.get("resume")
             final_stats[w] = est_w.stats
             rejected[w] = np.asarray(keep["rejected_k"]) + bounds[w][0]
             if sweep == 0 and not est_w.stats.converged:
