@@ -73,9 +73,10 @@ def test_exact_final_reaches_the_clipped_optimum():
 @pytest.mark.slow
 def test_a_failed_exact_pass_is_solved_again_clipped(monkeypatch):
     """Where the exact (indefinite) curvature cannot finish a pass (a stiff joint penalty ends it
-    in Error_In_Step_Computation), the same pass is solved again with the clipped curvature from
-    the same start: the estimate converges, at the clipped smoother's optimum, and the log says
-    so. The failure is forced here on every exact pass."""
+    in Error_In_Step_Computation, a stiff zero-velocity sigma sends it off until its budget),
+    the estimate is solved again from the initial guess with the clipped curvature: the former
+    path exactly, so the result is the clipped smoother's to the bit; the abandoned passes are
+    counted and the log says so. The failure is forced here on every exact pass."""
     from gnssmocap.estimator import solve as S
 
     s = simulate(SimConfig(scenario="walking", seed=5, still_s=3.0, duration_s=16.0))
@@ -93,13 +94,41 @@ def test_a_failed_exact_pass_is_solved_again_clipped(monkeypatch):
         return out
 
     monkeypatch.setattr(S, "run", run)
+    cfg = EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=exact-final"])
+    new = api.estimate(s, cfg, codegen=False)
+    assert len(exact_passes) == 1, "one exact pass, then the clipped path"
+    assert new.converged, new.stats.status
+    assert any("solved again from the initial guess with the clipped one" in line for line in new.log)
+    assert new.config == cfg  # the configuration asked for is the one recorded
+    assert new.stats.extra["stance_height_exact_failed"] == "Error_In_Step_Computation"
+    # the abandoned passes (the loose clipped one, the exact one) are counted before the former path's
+    n_ref = len(ref.stats.extra.get("passes", [ref.stats.iterations]))
+    assert new.stats.extra["passes"][2:] == ref.stats.extra.get("passes", [ref.stats.iterations])
+    assert len(new.stats.extra["passes"]) == 2 + n_ref
+    assert new.stats.iterations == ref.stats.iterations + sum(new.stats.extra["passes"][:2])
+    # the former path: the clipped smoother's result exactly
+    assert new.stats.cost == ref.stats.cost
+    for k in ref.sensors:
+        np.testing.assert_array_equal(new.sensors[k].p_L, ref.sensors[k].p_L)
+    # the log holds the former path's lines once, not the abandoned attempt's as well
+    assert [ln for ln in new.log if "smoother:" not in ln] == [ln for ln in ref.log if "smoother:" not in ln]
+
+
+@pytest.mark.slow
+def test_an_exact_pass_that_runs_on_is_stopped_at_its_budget(monkeypatch):
+    """An exact pass gets at most max(EXACT_PASS_MIN_ITER, 2 x the clipped pass' iterations)
+    iterations; past them it has left the minimum's basin, and the estimate is solved again
+    clipped. Forced here with a budget of 0 iterations (the clipped pass stopped at the switch
+    tolerance, so the exact one's start is not converged)."""
+    from gnssmocap.estimator import estimate as E
+
+    s = simulate(SimConfig(scenario="walking", seed=5, still_s=3.0, duration_s=16.0))
+    ref = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=clipped"]),
+                       codegen=False)
+    monkeypatch.setattr(E, "_exact_pass_budget", lambda min_iter, first_pass_iterations: 0)
     new = api.estimate(s, EstimatorConfig().with_overrides(["solver_options.stance_height_hessian=exact-final"]),
                        codegen=False)
-    assert exact_passes, "no pass had the exact Hessian"
     assert new.converged, new.stats.status
-    assert any("solved again with the clipped one" in line for line in new.log)
-    # the failed pass is counted: the clipped first pass, the exact one, the clipped retry
-    assert len(new.stats.extra["passes"]) >= 3
-    assert new.stats.cost <= ref.stats.cost * (1 + 1e-6)
-    dp = max(float(np.abs(ref.sensors[k].p_L - new.sensors[k].p_L).max()) for k in ref.sensors)
-    assert dp < 1e-3
+    assert new.stats.extra["stance_height_exact_failed"] == "Maximum_Iterations_Exceeded (budget 0)"
+    assert new.stats.extra["passes"][1] == 0
+    assert new.stats.cost == ref.stats.cost

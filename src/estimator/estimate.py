@@ -326,10 +326,37 @@ def prepare_problem(spec, codegen=None):
     return prob, report
 
 
+class _ExactPassFailed(Exception):
+    """The stance-height prior's exact-Hessian pass ended without converging (``run_smoother``
+    then solves the estimate again from its initial guess with the clipped curvature)."""
+
+    def __init__(self, status: str, passes: list, build_s: float):
+        super().__init__(status)
+        self.status, self.passes, self.build_s = status, passes, build_s
+
+
+#: the exact stance-height pass's iteration budget: at least this many, or twice the clipped
+#: pass' iterations. Newton from the clipped pass's point near a minimum needs 1-41 (ten 80 s
+#: walks, a 160 s and a 320 s walk); one that runs on has left the minimum's basin (a 16 s
+#: feet-only walk with a stiff zero-velocity sigma climbed from cost 2.7e3 to 7e8 in 300)
+EXACT_PASS_MIN_ITER = 50
+
+
+def _exact_pass_budget(min_iter: int, first_pass_iterations: int) -> int:
+    """Iterations allowed to the exact stance-height pass (``EXACT_PASS_MIN_ITER``)."""
+    return max(int(min_iter), 2 * int(first_pass_iterations))
+
+
 def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None,
                  arrival=None, departure=None, warm_start=None, keep=None) -> Estimate:
     """The smoother: one solve over the whole recording, then (each only when needed) a pass
     with the robust loss on the zero-velocity updates and a pass without the GNSS outliers.
+
+    With ``solver_options.stance_height_hessian = "exact-final"`` a pass with the stance-height
+    prior's exact Hessian that does not converge within its budget (``EXACT_PASS_MIN_ITER``)
+    makes the whole estimate start again from its initial guess with the clipped curvature: the
+    former path exactly, so its result is the clipped smoother's; the abandoned passes are
+    counted in the iterations and the log says so.
 
     A stop request (``interrupt``) ends the current IPOPT iteration and raises
     ``interrupt.Interrupted`` carrying the last iterate as a not-converged Estimate.
@@ -339,11 +366,39 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     initialisation priors), ``departure`` (the same on its last instant, from the instants
     after it), ``warm_start(layout, x0) -> x0`` (the previous window's solution
     over the overlap) and ``keep`` (a dict that receives the problem, solution and parameters)."""
+    t_start = time.perf_counter() if t_start is None else t_start
+    args = (session, pre, cfg, dims, set_name, sensor_segments, chain)
+    kw = dict(progress=progress, t_start=t_start, codegen=codegen, arrival=arrival, departure=departure,
+              warm_start=warm_start, keep=keep)
+    n_log = len(pre.log)
+    try:
+        return _run_smoother(*args, **kw)
+    except _ExactPassFailed as fail:
+        # the lines of the abandoned attempt (outliers found, passes started) are said again by
+        # the former path where they still hold
+        del pre.log[n_log:]
+        pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {fail.status} after "
+                       f"{sum(st.iterations for st in fail.passes)} iterations: solved again from the initial guess "
+                       "with the clipped one (solver_options.stance_height_hessian)")
+        so = cfg.solver_options
+        cfg_clipped = replace(cfg, solver_options=replace(so, stance_height_hessian="clipped"))
+        est = _run_smoother(session, pre, cfg_clipped, dims, set_name, sensor_segments, chain,
+                            abandoned=fail, **kw)
+        est.config = cfg
+        return est
+
+
+def _run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None,
+                  codegen=None, arrival=None, departure=None, warm_start=None, keep=None,
+                  abandoned: _ExactPassFailed | None = None) -> Estimate:
+    """``run_smoother``'s one attempt; ``abandoned``: an earlier attempt's failed exact pass,
+    whose passes are counted in this one's statistics."""
     from gnssmocap.estimator.initial_guess import initial_guess
     from gnssmocap.estimator.problem import make_spec, stance_height_pairs
     from gnssmocap.estimator.solve import _Progress, make_solver, run
 
     t_start = time.perf_counter() if t_start is None else t_start
+    t_attempt = time.perf_counter()
     has_gnss = pre.gnss is not None and len(pre.gnss.k) > 0
     antenna_segment = session.gnss.antenna_segment if session.gnss is not None else None
     feet = tuple(s for s, seg in sensor_segments.items() if seg.startswith("foot"))
@@ -384,15 +439,19 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         x0 = calibration.initial_extras(problem, x0, dims, cfg, measured)
     if warm_start is not None:
         x0 = warm_start(problem.layout, x0)
-    build_s = time.perf_counter() - t_start
-    passes = []
+    if abandoned is None:
+        build_s = time.perf_counter() - t_start
+        passes = []
+    else:  # the abandoned attempt's build, and this one's (its problems mostly from the cache)
+        build_s = abandoned.build_s + time.perf_counter() - t_attempt
+        passes = list(abandoned.passes)
 
-    def new_solver(problem):
+    def new_solver(problem, options=None):
         """IPOPT on ``problem`` with a progress / stop callback counting on from earlier passes."""
         cb = _Progress(problem.nlp.n_x, problem.nlp.n_g, problem.nlp.n_p, "smoother", problem.nlp.lbg, problem.nlp.ubg,
                        show=progress)
         cb.new_pass(sum(st.iterations for st in passes))
-        return make_solver(problem.nlp, cfg.solver_options, "smoother", callback=cb), cb
+        return make_solver(problem.nlp, options or cfg.solver_options, "smoother", callback=cb), cb
 
     solver, cb = new_solver(problem)
 
@@ -457,7 +516,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     if sh_exact_now:
         spec = replace(spec, stance_height_hessian="exact")
         rebuild = True
-    def solve_rebuilt(spec_new, x_start, lam):
+    def solve_rebuilt(spec_new, x_start, lam, options=None):
         """A pass on the problem of ``spec_new`` (assembled, or taken from the cache), warm started."""
         nonlocal problem, p, solver, cb
         problem, rep = prepare_problem(spec_new, codegen)
@@ -465,21 +524,26 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         problem.set_lever_arm(l_S)
         p = parameters(problem)
         cb.finish()
-        solver, cb = new_solver(problem)
+        solver, cb = new_solver(problem, options)
         return solve(x_start, lam)
 
     if rebuild:
-        x_from, lam_from = x, (lam_g, lam_x)
-        x, lam_g, lam_x, _ = solve_rebuilt(spec, x_from, lam_from)
+        budget = _exact_pass_budget(EXACT_PASS_MIN_ITER, passes[-1].iterations) if sh_exact_now else None
+        exact_opts = replace(so, max_iter=budget) if budget is not None and budget < so.max_iter else None
+        x, lam_g, lam_x, _ = solve_rebuilt(spec, x, (lam_g, lam_x), exact_opts)
         loose_first = False
-        if sh_exact_now and not passes[-1].converged and not passes[-1].status.startswith("Maximum"):
-            # the exact (indefinite) curvature can fail where the clipped one does not (a stiff
-            # joint penalty: Error_In_Step_Computation): the same pass again, clipped, from the
-            # same start; an iteration or time limit the user set is kept, not retried
-            pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {passes[-1].status}: "
-                           "the pass solved again with the clipped one (solver_options.stance_height_hessian)")
-            spec = replace(spec, stance_height_hessian="clipped")
-            x, lam_g, lam_x, _ = solve_rebuilt(spec, x_from, lam_from)
+        last = passes[-1]
+        user_limit = (last.status.startswith("Maximum") and exact_opts is None) or "Time" in last.status
+        if sh_exact_now and not last.converged and not user_limit:
+            # the exact (indefinite) curvature can fail where the clipped one does not: a stiff
+            # joint penalty ends it in Error_In_Step_Computation at IPOPT's rounding floor, a
+            # stiff zero-velocity sigma on a model that does not fit sends it off along the
+            # negative curvature (budget exceeded). Retried from this pass's start, the clipped
+            # curvature failed too on the first: the estimate is solved again from the initial
+            # guess, clipped (``run_smoother``). An iteration or time limit the user set is kept.
+            cb.finish()
+            raise _ExactPassFailed(last.status if exact_opts is None or not last.status.startswith("Maximum")
+                                   else f"{last.status} (budget {budget})", passes, build_s)
     if loose_first and passes[-1].converged:  # no robust pass: the least-squares one finished at tol
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     # outliers: epochs beyond the chi-square gate at the (robust) solution, judged against
@@ -497,6 +561,8 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         x, lam_g, lam_x, _ = solve(x, (lam_g, lam_x))
     cb.finish()
     stats = _combine_passes(passes, build_s, t_start)
+    if abandoned is not None:
+        stats.extra["stance_height_exact_failed"] = abandoned.status
     dyn = [st for st in problem.nlp.stages if st.term == "dynamics"]
     n_dyn = sum(st.n_inst * st.n_out for st in dyn)
     if n_dyn and "dynamics" in stats.cost_by_term:
