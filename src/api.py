@@ -38,11 +38,12 @@ __all__ = [
 ]
 
 
-def load_session(path: str | os.PathLike) -> Session:
-    """Read and validate an HDF5 session (docs/session-format.md)."""
+def load_session(path: str | os.PathLike, truth: bool = True) -> Session:
+    """Read and validate an HDF5 session (docs/session-format.md); ``truth=False`` leaves its
+    ground truth unread (``session.truth`` None: what an estimate needs)."""
     from gnssmocap.io.session_h5 import read_session
 
-    return read_session(path)
+    return read_session(path, truth=truth)
 
 
 def save_session(session: Session, path: str | os.PathLike, overwrite: bool = False) -> None:

@@ -742,3 +742,18 @@ def test_docs_h5py_example_runs(tmp_path, monkeypatch):
     np.testing.assert_array_equal(scope["t_session"], full_session().imus["pelvis"].t_s)
     np.testing.assert_allclose(scope["t_gnss"], full_session().gnss.t_s + 0.3125)
     assert scope["segment"] == "pelvis"
+
+
+def test_read_without_truth_leaves_only_the_truth_out(tmp_path):
+    """``truth=False`` (what an estimate reads) gives the same session without its ground
+    truth, and does not read the truth group at all: a malformed truth does not stop it."""
+    path = tmp_path / "walk.h5"
+    path.write_bytes(_valid_file_bytes())
+    r = read_session(path, truth=False)
+    assert r.truth is None
+    assert_same(r, dataclasses.replace(full_session(), truth=None))
+    with h5py.File(path, "r+") as h5:
+        del h5["/truth/sensors/foot_l/q_L"]
+    with pytest.raises(InputError, match="/truth/sensors/foot_l/q_L"):
+        read_session(path)
+    assert read_session(path, truth=False).truth is None

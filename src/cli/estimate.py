@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     check_writable_target(args.output, overwrite=args.force)
     if args.keep_partial:
         check_writable_target(partial_path(args.output), overwrite=args.force)
-    session = api.load_session(args.session)
+    session = api.load_session(args.session, truth=False)  # the estimate does not use the ground truth
     try:
         with interrupt.signals():
             est = api.estimate(session, cfg, progress=not args.quiet, codegen=codegen)

@@ -7,14 +7,25 @@ import datetime as dt
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gnssmocap.errors import InputError
-from gnssmocap.io.gnss_frames import FrameStats
 from gnssmocap.io.session import GnssData
 from gnssmocap.models.body import SEGMENTS
+
+if TYPE_CHECKING:
+    from gnssmocap.io.gnss_frames import FrameStats
+
+
+def _frame_stats() -> FrameStats:
+    """An empty ``FrameStats``, imported here only: the frame decoders (pyubx2, pynmeagps) stay
+    unloaded for the commands that only read these defaults (the CLI's parser)."""
+    from gnssmocap.io.gnss_frames import FrameStats
+
+    return FrameStats()
+
 
 # --- constants --------------------------------------------------------------------------
 #: default 1-sigma user-equivalent range error (m) for DOP-derived position sigmas: the
@@ -113,7 +124,7 @@ class GnssImportReport:
     source: str = "<stream>"
     header_lines: list[str] = field(default_factory=list)
     header_bytes: int = 0
-    frames: FrameStats = field(default_factory=FrameStats)
+    frames: FrameStats = field(default_factory=_frame_stats)
     epochs_seen: int = 0
     epochs_kept: int = 0
     dropped: Counter = field(default_factory=Counter)

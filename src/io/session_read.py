@@ -33,12 +33,14 @@ from gnssmocap.io.session import (
 )
 from gnssmocap.io.session_check import _attr_path, _brief, _Check, _join, validate_session
 
-def read_session(path: str | os.PathLike) -> Session:
+def read_session(path: str | os.PathLike, truth: bool = True) -> Session:
     """Read and validate an HDF5 session file (format v1).
 
     Raises ``InputError`` with a one-line message naming the file and the path inside it
     for every kind of bad input (see the module docstring); never another exception for a
-    bad file.
+    bad file. ``truth=False`` leaves the ground truth (``/truth``) unread and unchecked
+    (``session.truth`` is None): an estimate does not use it, and a simulated session's truth
+    is the larger part of the file.
     """
     name = str(path)
     p = Path(path)
@@ -51,7 +53,7 @@ def read_session(path: str | os.PathLike) -> Session:
     except OSError as err:
         raise InputError(f"not an HDF5 file, or truncated or corrupt ({_brief(err)})", file=name) from None
     try:
-        session = _Reader(h5, name).session()
+        session = _Reader(h5, name).session(truth=truth)
     finally:
         with contextlib.suppress(Exception):
             h5.close()
@@ -228,7 +230,7 @@ class _Reader:
         return {k: self.attr(obj, obj_path, k, "num") for k in keys}
 
     # --- session -------------------------------------------------------------------------
-    def session(self) -> Session:
+    def session(self, truth: bool = True) -> Session:
         root = self.group("/")
         fmt = self.attr(root, "/", lay.ATTR_FORMAT, "str")
         if fmt != lay.FORMAT_NAME:
@@ -257,7 +259,7 @@ class _Reader:
             gnss=self.gnss(),
             receiver_imu=self.receiver_imu(),
             contacts=self.contacts(),
-            truth=self.truth(),
+            truth=self.truth() if truth else None,
             reference=self.reference(),
             clocks=self.clocks(),
             metadata=metadata,
