@@ -23,6 +23,7 @@ stages (``hessian="gauss-newton"``, constraint curvature always exact).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -142,8 +143,41 @@ def _triu_pattern(H: ca.SX) -> tuple[np.ndarray, np.ndarray, list]:
     return rows[keep], cols[keep], exprs
 
 
+#: sparsity patterns and summation matrices of recent assemblies, keyed by a digest of their
+#: index arrays: a smoother's passes rebuild problems that differ in a stage's loss, not in where
+#: its entries go (the least-squares and the robust pass: the same Jacobian and Hessian
+#: patterns), and their construction (casadi's Sparsity from Python lists) is ~40 % of a build
+_PATTERN_CACHE: dict = {}
+_PATTERN_CACHE_SIZE = 6
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a, dtype=np.int64)
+        h.update(str(a.shape).encode())
+        h.update(a.data)
+    return h.hexdigest()
+
+
+def _pattern_cached(key: tuple, make):
+    hit = _PATTERN_CACHE.pop(key, None)
+    if hit is None:
+        hit = make()
+    _PATTERN_CACHE[key] = hit  # most recently used last
+    while len(_PATTERN_CACHE) > _PATTERN_CACHE_SIZE:
+        _PATTERN_CACHE.pop(next(iter(_PATTERN_CACHE)))
+    return hit
+
+
 def _ccs(nrow: int, ncol: int, rows: np.ndarray, cols: np.ndarray) -> tuple[ca.Sparsity, np.ndarray]:
-    """Sparsity of the (row, col) triplets and, per triplet, its nonzero index (duplicates share one)."""
+    """Sparsity of the (row, col) triplets and, per triplet, its nonzero index (duplicates share
+    one); cached per content (``_PATTERN_CACHE``)."""
+    key = ("ccs", int(nrow), int(ncol), _digest(rows, cols))
+    return _pattern_cached(key, lambda: _ccs_uncached(nrow, ncol, rows, cols))
+
+
+def _ccs_uncached(nrow: int, ncol: int, rows: np.ndarray, cols: np.ndarray) -> tuple[ca.Sparsity, np.ndarray]:
     key = cols.astype(np.int64) * nrow + rows.astype(np.int64)
     uniq, inverse = np.unique(key, return_inverse=True)
     u_cols = uniq // nrow
@@ -156,7 +190,13 @@ def _ccs(nrow: int, ncol: int, rows: np.ndarray, cols: np.ndarray) -> tuple[ca.S
 
 
 def _sum_matrix(n_rows: int, target: np.ndarray) -> ca.DM:
-    """Sparse 0/1 matrix S with (S v)[target[j]] += v[j] (one nonzero per column)."""
+    """Sparse 0/1 matrix S with (S v)[target[j]] += v[j] (one nonzero per column); cached per
+    content (``_PATTERN_CACHE``)."""
+    key = ("sum", int(n_rows), _digest(target))
+    return _pattern_cached(key, lambda: _sum_matrix_uncached(n_rows, target))
+
+
+def _sum_matrix_uncached(n_rows: int, target: np.ndarray) -> ca.DM:
     n_cols = len(target)
     sp = ca.Sparsity(int(n_rows), int(n_cols), np.arange(n_cols + 1).tolist(), np.asarray(target, dtype=np.int64).tolist())
     return ca.DM(sp, 1.0)

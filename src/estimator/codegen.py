@@ -138,7 +138,25 @@ def hash_functions(h, funs: list[ca.Function]):
     return h
 
 
+#: stage keys by the identity of their functions (kept alive here): a smoother's later passes
+#: rebuild problems from mostly the same (cached) stage functions, whose serialisation is what
+#: the key costs
+_KEYS: dict = {}
+
+
 def stage_key(funs: list[ca.Function], opts: CodegenOptions) -> str:
+    memo = (tuple(id(f) for f in funs), opts.resolved_compiler(), tuple(opts.flags))
+    hit = _KEYS.get(memo)
+    if hit is not None and all(a is b for a, b in zip(hit[0], funs)):
+        return hit[1]
+    key = _stage_key(funs, opts)
+    _KEYS[memo] = (list(funs), key)
+    while len(_KEYS) > 256:
+        _KEYS.pop(next(iter(_KEYS)))
+    return key
+
+
+def _stage_key(funs: list[ca.Function], opts: CodegenOptions) -> str:
     h = hashlib.sha256()
     h.update(f"casadi {ca.__version__}\n".encode())
     comp = opts.resolved_compiler()
