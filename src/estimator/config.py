@@ -291,16 +291,16 @@ class SolverOptions:
     #: or ``inertial`` (those tracks then made consistent with each sensor's IMU increments,
     #: ``initial_guess.inertial_track``; docs/solver.md)
     initial_guess: str = "inertial"
-    #: the smoother's curvature of the stance-height prior's redescending loss: ``clipped`` in
-    #: every pass (its negative curvature beyond the inflection set to zero: no inertia
-    #: corrections, but a linear tail — the dual infeasibility fell x0.7-0.8 per iteration and
-    #: the 320 s walk took 208 iterations), or ``exact-final``: the first pass clipped to
-    #: ``stance_height_switch_tol``, then the loss's exact Hessian from there (Newton's
-    #: quadratic convergence near the minimum the clipped start leads to: ten 80 s walks
-    #: 370 -> 234 iterations at the same optima, a 320 s walk 208 -> 68 at a minimum 5.7e-6
-    #: higher; a pass the exact form cannot finish is solved again clipped). Not the default:
-    #: two slow tests still fail with it (docs/solver.md)
-    stance_height_hessian: str = "clipped"
+    #: the smoother's curvature of the stance-height prior's redescending loss: ``exact-final``
+    #: (default): the first pass with the clipped curvature (its negative curvature beyond the
+    #: inflection set to zero: no inertia corrections) to ``stance_height_switch_tol``, then the
+    #: loss's exact Hessian from there (Newton's quadratic convergence near the minimum the
+    #: clipped start leads to, without the clipped form's linear tail: ten 80 s walks 370 -> 234
+    #: iterations at the same optima, a 320 s walk 208 -> 68 at a minimum 5.7e-6 higher); an
+    #: exact pass that fails or exceeds its budget restarts the estimate clipped from the
+    #: initial guess (``estimate.run_smoother``: then the result is ``clipped``'s exactly). Or
+    #: ``clipped`` in every pass (the former default; docs/solver.md)
+    stance_height_hessian: str = "exact-final"
     #: ``exact-final``: the scaled tolerance of the clipped first pass before the exact passes
     stance_height_switch_tol: float = 1e-3
     ipopt: dict = field(default_factory=dict)
