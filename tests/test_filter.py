@@ -256,6 +256,12 @@ def gauge_window():
     """A three-instant window during walking (contacts only, no fixes) at the initial guess
     (not a solution: its residuals are not zero), a prior on its first instant linearised at
     another point (the velocities 0.3 m/s off), and what the elimination needs."""
+    return walking_window(gnss=False)
+
+
+def walking_window(gnss: bool):
+    """``gauge_window``'s window, with the receiver's fixes and velocities (``gnss``) or
+    without them: ``(prob, pre, cfg, dims, k0, priors, x, z_bar)``."""
     from gnssmocap.estimator.estimate import antenna_lever_arm, initial_priors
     from gnssmocap.estimator.initial_guess import initial_guess
     from gnssmocap.estimator.preprocess import PreprocessConfig, preprocess
@@ -263,11 +269,13 @@ def gauge_window():
     from gnssmocap.models.body import BodyDimensions
 
     s = simulate(SimConfig(scenario="walking", seed=1, still_s=3.0, duration_s=7.0))
-    cfg = api.EstimatorConfig(solver="filter").with_terms(gnss_position=False, gnss_velocity=False)
+    cfg = api.EstimatorConfig(solver="filter")
+    if not gnss:
+        cfg = cfg.with_terms(gnss_position=False, gnss_velocity=False)
     pre = preprocess(s, PreprocessConfig(use_given_contacts=False))
     dims = BodyDimensions.from_height(s.subject.height_m)
     seg = {n: s.imus[n].segment for n in pre.sensors}
-    spec = make_spec(seg, "full", 3, cfg, False, None, arrival_prior=True)
+    spec = make_spec(seg, "full", 3, cfg, gnss, "pelvis" if gnss else None, arrival_prior=True)
     prob = Problem(spec)
     prob.set_lever_arm(antenna_lever_arm(s, pre, spec, cfg))
     priors, p0 = initial_priors(pre, spec, cfg, prob._lever_S)

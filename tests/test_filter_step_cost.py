@@ -49,28 +49,10 @@ def test_shifted_parameters_equal_the_full_refill(overrides, monkeypatch):
 def window():
     """A three-instant walking window at the initial guess (residuals not zero), with GNSS,
     and a prior on its first instant at another point (velocities 0.3 m/s off)."""
-    from gnssmocap.estimator.estimate import antenna_lever_arm, initial_priors
-    from gnssmocap.estimator.initial_guess import initial_guess
-    from gnssmocap.estimator.preprocess import PreprocessConfig, preprocess
-    from gnssmocap.estimator.problem import Problem, make_spec
-    from gnssmocap.models.body import BodyDimensions
+    from test_filter import walking_window
 
-    s = simulate(SimConfig(scenario="walking", seed=1, still_s=3.0, duration_s=7.0))
-    cfg = api.EstimatorConfig(solver="filter")
-    pre = preprocess(s, PreprocessConfig(use_given_contacts=False))
-    dims = BodyDimensions.from_height(s.subject.height_m)
-    seg = {n: s.imus[n].segment for n in pre.sensors}
-    spec = make_spec(seg, "full", 3, cfg, True, "pelvis", arrival_prior=True)
-    prob = Problem(spec)
-    prob.set_lever_arm(antenna_lever_arm(s, pre, spec, cfg))
-    priors, p0 = initial_priors(pre, spec, cfg, prob._lever_S)
-    k0 = 45
-    x = initial_guess(pre, spec, prob.layout, dims, p0, prob._lever_S, True, k0=k0)
-    L = prob.layout
-    rng = np.random.default_rng(5)
-    z_bar = np.concatenate([x[L.step_idx(0)], x[np.concatenate([L.idx(n, "ba") for n in L.sensors])]])
-    for i in range(len(L.sensors)):
-        z_bar[13 * i + 3 : 13 * i + 6] += 0.3 * rng.normal(size=3)
+    prob, pre, cfg, dims, k0, priors, x, z_bar = walking_window(gnss=True)
+    rng = np.random.default_rng(6)
     nz = len(z_bar)
     A = rng.normal(size=(nz, nz))
     prior = (z_bar, rng.normal(size=nz), A @ A.T + nz * np.eye(nz))
