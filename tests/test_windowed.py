@@ -66,6 +66,8 @@ def test_windows_on_consistent_data_reproduce_the_full_solve(noise_free):
         assert d.max() < 0.01, (seg, d.max())
     assert win.stats.max_violation < 1e-6
     assert any("overlapping windows" in line for line in win.log)
+    # the stance-height pairs across a seam are not in its prior, and the log says what that costs
+    assert any("left out of the seams' priors" in line and "above_s = 0" in line for line in win.log)
 
 
 def test_batched_seam_elimination_equals_the_filter_chain(noise_free):

@@ -338,7 +338,9 @@ def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_
     stats.extra["sweeps"] = sweeps
     if dropped:
         pre.log.append(f"smoother: {dropped} factor(s) reaching over more than one step left out of the seams' priors "
-                       "(stance-height pairs across a seam)")
+                       "(stance-height pairs across a seam): each window's height level then comes from its own GNSS "
+                       "heights, and the vertical can differ from a full solve by decimetres (0.53 m RMS on a simulated "
+                       "240 s walk, docs/solver.md 'Hour-long sessions'; smoother_windows.above_s = 0 for the full solve)")
     if len(rej):
         pre.log.append(f"GNSS: {len(rej)} epoch(s) beyond the chi-square gate rejected in their windows")
     return make_estimate("smoother", lay, x_all, spec_all, pre, cfg, dims, set_name, sensor_segments, stats,
