@@ -256,7 +256,11 @@ def test_a_resumed_window_whose_exact_pass_fails_is_solved_again_clipped(noise_f
 
     monkeypatch.setattr(W, "run_smoother", smoother)
     monkeypatch.setattr(S, "run", run)
-    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL)
+    # the first sweep clipped, so that only the resumed solves are on the exact form (with the
+    # default, exact-final, a first-sweep window's failed exact pass restarts that window
+    # clipped from its initial guess: tests/test_stance_height_hessian.py)
+    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL).with_overrides(
+        ["solver_options.stance_height_hessian=clipped"])
     est = api.estimate(noise_free, cfg)
     nw = len(est.stats.extra["windows"])
     assert nw - 1 <= len(failed) <= 2 * (nw - 1)  # the resumed solves' exact passes (windows with stance pairs)
