@@ -386,11 +386,14 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         # the lines of the abandoned attempt (outliers found, passes started) are said again by
         # the former path where they still hold
         del pre.log[n_log:]
+        start = "the initial guess" if resume is None else "the window's warm start"
         pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {fail.status} after "
-                       f"{sum(st.iterations for st in fail.passes)} iterations: solved again from the initial guess "
+                       f"{sum(st.iterations for st in fail.passes)} iterations: solved again from {start} "
                        "with the clipped one (solver_options.stance_height_hessian)")
         so = cfg.solver_options
         cfg_clipped = replace(cfg, solver_options=replace(so, stance_height_hessian="clipped"))
+        if resume is not None:  # a resumed window keeps its other decisions (and rejected epochs)
+            kw["resume"] = {**resume, "stance_height_hessian": "clipped"}
         est = _run_smoother(session, pre, cfg_clipped, dims, set_name, sensor_segments, chain,
                             abandoned=fail, **kw)
         est.config = cfg
@@ -553,11 +556,9 @@ def _run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, pro
     if (resume is not None and spec.stance_height_hessian == "exact" and not passes[-1].converged
             and not passes[-1].status.startswith("Maximum") and passes[-1].status != "Interrupted"):
         # a resumed window on the exact stance-height Hessian that cannot finish: solved again
-        # clipped from the same start, as the pass after a clipped one is (below)
-        pre.log.append(f"smoother: the stance-height prior's exact Hessian ended {passes[-1].status}: "
-                       "the pass solved again with the clipped one (solver_options.stance_height_hessian)")
-        spec = replace(spec, stance_height_hessian="clipped")
-        x, lam_g, lam_x, _ = solve_rebuilt(spec, x0, None)
+        # from the same start with the clipped one (``run_smoother``), as a full solve is
+        cb.finish()
+        raise _ExactPassFailed(passes[-1].status, passes, build_s)
     if rebuild:
         budget = _exact_pass_budget(EXACT_PASS_MIN_ITER, passes[-1].iterations) if sh_exact_now else None
         exact_opts = replace(so, max_iter=budget) if budget is not None and budget < so.max_iter else None
