@@ -14,7 +14,7 @@ for a 2-instant window); the shift is one gather.
 What the shift cannot carry, the caller refills in full (``Problem.parameters``): the first
 step of a problem shape, a step whose GNSS epoch the gate rejects, and the stance-height
 prior's node form (its anchors follow the filter's own estimates, which change inside the
-window). ``tests/test_filter.py`` checks the shifted vector against the full refill (equal to
+window). ``tests/test_filter_step_cost.py`` checks the shifted vector against the full refill (equal to
 0.0) over a multi-step run.
 """
 
