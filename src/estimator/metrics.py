@@ -237,6 +237,73 @@ def walk_legs(t_s: np.ndarray, p_L: np.ndarray, trial_s: tuple[float, float], ut
     }
 
 
+def _rot2(a: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) rotations about the vertical by angles a (rad)."""
+    c, s = np.cos(a), np.sin(a)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def loop_closure_fits(t_s: np.ndarray, p_L: np.ndarray, heading_rad: np.ndarray, stance_t_s: np.ndarray) -> dict:
+    """Which one-parameter error would close a closed-loop walk's horizontal track.
+
+    ``p_L`` (N, 3) positions (m, z up) at times ``t_s`` (N,) (s) of a walk that ends where it
+    started, so its horizontal closure ``C = sum_j dp_j`` (dp_j = p_j+1 - p_j, east-north) is
+    the error; ``heading_rad`` (N,) the track's heading change since its start (rad, unwrapped;
+    e.g. between stances' orientations); ``stance_t_s`` the stances' times (s), which cut the
+    track into strides. A uniform scale and a constant rotation leave a closed loop closed, so
+    neither can be the error; each model below can, and the fit says how much of C it explains:
+
+    - heading drift: dp_j rotated by -b (t_j - t_0) (a constant gyro bias error b about up);
+      ``heading_rate_dps`` = b (deg/s, positive: the track turns too far anticlockwise),
+      ``heading_over_walk_deg`` = b (t_N - t_0), ``heading_left_m`` = |C| after it;
+    - turn scale: dp_j rotated by -k psi_j (a scale error k of the gyroscope about up);
+      ``turn_scale_pct`` = 100 k, ``turn_scale_left_m``;
+    - length drift: dp_j scaled by 1 + a (t_j - t_0) (stride length changing through the walk);
+      ``length_drift_pct_per_min`` = 6000 a, ``length_left_m``;
+    - lateral step: every stride (between consecutive stances) gains c to its left;
+      ``lateral_step_mm`` = 1000 c, ``lateral_left_m``.
+
+    Rotations are fitted exactly (bounded 1-D search: |b| <= 1 deg/s, |k| <= 5 %), the scales by
+    linear least squares. Also ``C`` (2,), ``C_m`` = |C|, ``duration_s``, ``turn_deg`` =
+    the heading change over the walk.
+    """
+    from scipy.optimize import minimize_scalar
+
+    t = np.asarray(t_s, float)
+    p = np.asarray(p_L, float)
+    psi = np.asarray(heading_rad, float)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] != t.shape[0] or psi.shape != t.shape:
+        raise ValueError(f"positions {p.shape}, headings {psi.shape} do not match times {t.shape}")
+    dp = np.diff(p[:, :2], axis=0)
+    tm = 0.5 * (t[1:] + t[:-1]) - t[0]
+    pm = 0.5 * (psi[1:] + psi[:-1])
+    C = dp.sum(axis=0)
+
+    def rot_fit(angle_of: np.ndarray, bound: float) -> tuple[float, float]:
+        def cost(x: float) -> float:
+            c = np.einsum("nij,nj->i", _rot2(-x * angle_of), dp)
+            return float(c @ c)
+
+        r = minimize_scalar(cost, bounds=(-bound, bound), method="bounded", options={"xatol": bound * 1e-8})
+        return float(r.x), math.sqrt(max(r.fun, 0.0))
+
+    b, res_b = rot_fit(tm, math.radians(1.0))
+    k, res_k = rot_fit(pm, 0.05)
+    D = (tm[:, None] * dp).sum(axis=0)
+    a = -float(C @ D / (D @ D)) if D @ D > 0 else 0.0
+    P = np.stack([np.interp(np.asarray(stance_t_s, float), t, p[:, j]) for j in range(2)], 1)
+    ds = np.diff(P, axis=0)
+    nrm = np.stack([-ds[:, 1], ds[:, 0]], 1) / np.maximum(np.linalg.norm(ds, axis=1, keepdims=True), 1e-12)
+    N = nrm.sum(axis=0)
+    c = -float(C @ N / (N @ N)) if N @ N > 1e-12 else 0.0
+    T = float(t[-1] - t[0])
+    return {"C": C.tolist(), "C_m": float(np.linalg.norm(C)), "duration_s": T, "turn_deg": math.degrees(psi[-1] - psi[0]),
+            "heading_rate_dps": math.degrees(b), "heading_over_walk_deg": math.degrees(b) * T, "heading_left_m": res_b,
+            "turn_scale_pct": 100 * k, "turn_scale_left_m": res_k,
+            "length_drift_pct_per_min": 6000 * a, "length_left_m": float(np.linalg.norm(C + a * D)),
+            "lateral_step_mm": 1e3 * c, "lateral_left_m": float(np.linalg.norm(C + c * N))}
+
+
 def _clean(d: dict) -> dict:
     """NaN -> None so that the JSON says null."""
     for k, v in list(d.items()):
