@@ -151,6 +151,10 @@ def _patch_up_from_runs(which: str) -> None:
     P._bias_up_from_run = patched
 
 
+def _fmt(x: float | None) -> str:
+    return "none" if x is None else f"{x:+.3f}"
+
+
 def _prior_up(log: list[str]) -> float | None:
     """The foot's gyro-bias prior mean about up (deg/s) from the preprocessing log line."""
     import re
@@ -218,7 +222,7 @@ def run(label: str, overrides: list[str]) -> None:
         with JSONL.open("a") as f:
             f.write(json.dumps(rec_out) + "\n")
         print(f"{label} {rec}: {rec_out['drift_3d_m']:.3f} / {ours['C_m']:.3f} / {rec_out['drift_v_m']:+.3f} m, bias about up "
-              f"{bw_up:+.4f} deg/s (prior mean {rec_out['prior_up_dps']:+.3f}), cost {rec_out['cost']:.2f}, converged {est.converged}, {wall:.0f} s", flush=True)
+              f"{bw_up:+.4f} deg/s (prior mean {_fmt(rec_out['prior_up_dps'])}), cost {rec_out['cost']:.2f}, converged {est.converged}, {wall:.0f} s", flush=True)
         for who, d in (("ours", ours), ("gaitmap", gm)):
             print(f"  {who:8s} |C| {d['C_m']:.3f} m, turn {d['turn_deg']:+.2f} deg | heading drift {d['heading_rate_dps']:+.4f} deg/s "
                   f"({d['heading_over_walk_deg']:+.2f} deg) leaves {d['heading_left_m']:.3f} | turn scale {d['turn_scale_pct']:+.3f} % "
