@@ -37,6 +37,7 @@ VARIANTS = {
                                                                         "stance.swing_restores_peeled=false"],
     "stance samples on": ['terms.stance_samples="penalty"'],
     "forefoot pivot at the toe tip": ['terms.forefoot_pivot="toe"'],
+    "foot's bias about up without its still run's first 2 s": ["foot_bias_up_settle_s=2.0"],
     "stance samples on, uncovered intervals only": ['terms.stance_samples="penalty"', 'terms.stance_samples_where="uncovered"'],
 }
 KEYS = ("foot_track_rmse_m", "pelvis_rmse_h_m", "heading_rmse_deg", "knee_flex_rmse_deg", "hip_flex_rmse_deg")

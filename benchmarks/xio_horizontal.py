@@ -25,8 +25,9 @@ rotation leave a closed loop closed, so they cannot be the error. Stride by stri
 gaitmap's track (both cut at gaitmap's stances): the stride-direction difference accumulated over
 the straight strides and over the turning ones (|turn| > 30 deg), the strides' length ratio, and
 the mean gyro bias about up of ours. ``PP:FIELD=VALUE`` replaces a field of the preprocessing
-configuration (as ``benchmarks/real_variants.py``); ``UPRUN:first|last|both`` takes the foot's bias
-prior mean about up from its first still run (the default), its last (after the walk) or both; ``UP:X`` adds X deg/s to the foot's gyro-bias
+configuration (as ``benchmarks/real_variants.py``); ``UPRUN:first|last|both|skip:S`` takes the foot's
+bias prior mean about up from its first still run (the default), its last (after the walk), both, or
+the first without its first S seconds (the settling after the foot is put down); ``UP:X`` adds X deg/s to the foot's gyro-bias
 linearisation point about up (the bias prior's mean): how far the estimate follows says how much
 the data observe it. ``SPEC:S`` changes the imported stream first, S as ``benchmarks/xio_vertical.py``'s
 stream specs (``shift:MS``, ``rotg:AXIS:DEG``, ``rota:AXIS:DEG``, ``scaleg:AXIS:REL``, ``scalea:AXIS:REL``).
@@ -137,7 +138,12 @@ def _patch_up_from_runs(which: str) -> None:
             tb = tg[b - 1] - (cfg.still_margin_s if b < len(tg) else 0.0)
             if tb - ta >= cfg.min_still_s:
                 runs.append((ta, tb))
-        pick = {"first": runs[:1], "last": runs[-1:], "both": [runs[0], runs[-1]] if len(runs) > 1 else runs[:1]}[which]
+        if which.startswith("skip"):  # the first run without its first SKIP seconds (if >= min_still_s remain)
+            skip = float(which.split(":")[1])
+            r0 = [r for r in runs if r[1] > t_from_s][:1]
+            pick = [(r0[0][0] + skip, r0[0][1])] if r0 and r0[0][1] - r0[0][0] - skip >= cfg.min_still_s else r0
+        else:
+            pick = {"first": runs[:1], "last": runs[-1:], "both": [runs[0], runs[-1]] if len(runs) > 1 else runs[:1]}[which]
         sel = np.zeros(len(t), bool)
         for ta, tb in pick:
             sel |= (t >= ta) & (t <= tb)

@@ -53,3 +53,45 @@ def test_a_foot_takes_its_bias_about_up_from_its_whole_still_run():
         if not n.startswith("foot"):
             np.testing.assert_array_equal(new.increments[n].bw_lin, old.increments[n].bw_lin)
     assert any("gyro bias foot_r: about up" in line for line in new.log)
+
+
+def test_the_settling_is_left_out_of_the_foot_run_mean_about_up():
+    """A foot whose gyro settles after the recording starts (a 0.3 deg/s turn about up decaying
+    over 0.5 s, then its bias): the run's mean takes in the settling, the run without its first
+    2 s (``bias_up_settle_s``, the default) does not; the tilt components and the sensors above the ankle stay
+    as they were; a run too short to leave ``min_still_s`` after the skip is used whole."""
+    from dataclasses import replace
+
+    s = api.simulate(scenario="walking", seed=2, duration_s=30.0)  # 20 s standing
+    foot = s.imus["foot_r"]
+    t = foot.t_s - foot.t_s[0]
+    up = np.mean(foot.acc_S[t < 2.0], axis=0)
+    up /= np.linalg.norm(up)
+    settle = np.deg2rad(3.0) * np.exp(-t / 0.5)
+    s = replace(s, imus={**s.imus, "foot_r": replace(foot, gyr_S=foot.gyr_S + settle[:, None] * up)})
+    whole = preprocess(s, PreprocessConfig(bias_up_settle_s=0.0))
+    skip = preprocess(s, PreprocessConfig())  # the default: 2 s
+    assert skip.increments["foot_r"].bw_lin.tolist() == preprocess(s, PreprocessConfig(bias_up_settle_s=2.0)).increments["foot_r"].bw_lin.tolist()
+    true = s.truth.gyro_bias_S["foot_r"][0]
+    err_up = {k: np.rad2deg(abs((p.increments["foot_r"].bw_lin - true) @ up)) for k, p in (("whole", whole), ("skip", skip))}
+    assert err_up["whole"] > 0.05, err_up  # 3 deg/s * 0.5 s spread over the ~20-s run
+    assert err_up["skip"] < 0.2 * err_up["whole"], err_up  # e^-4 of the settling is left after 2 s
+    d = skip.increments["foot_r"].bw_lin - whole.increments["foot_r"].bw_lin
+    np.testing.assert_allclose(d - (d @ up) * up, 0.0, atol=1e-7)
+    for n in s.imus:
+        if not n.startswith("foot"):  # the other foot, still from the start, moves by its own first 2 s only
+            np.testing.assert_array_equal(skip.increments[n].bw_lin, whole.increments[n].bw_lin)
+    # a skip that leaves less than min_still_s of the run: the whole run, as without it
+    too_long = preprocess(s, PreprocessConfig(bias_up_settle_s=100.0))
+    np.testing.assert_array_equal(too_long.increments["foot_r"].bw_lin, whole.increments["foot_r"].bw_lin)
+
+
+def test_a_negative_settling_time_is_refused():
+    import pytest
+
+    from gnssmocap.errors import InputError
+
+    with pytest.raises(InputError, match="bias_up_settle_s"):
+        PreprocessConfig(bias_up_settle_s=-1.0)
+    with pytest.raises(InputError, match="foot_bias_up_settle_s"):
+        api.EstimatorConfig(foot_bias_up_settle_s=-1.0)

@@ -116,3 +116,29 @@ def test_forefoot_pivot_at_the_ball_removes_most_of_the_height_gain(name):
     bound = {"short_walk": 0.11, "long_walk": 0.22}[name]  # measured 0.084 / 0.167 m
     assert abs(v) < bound and d3 < bound + 0.02, (v, d3)
     assert v_toe > 1.5 * abs(v), (v_toe, v)  # measured 1.9x (short) and 2.8x (long)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["short_walk", "long_walk"])
+def test_the_gyro_settling_left_out_of_the_foot_bias_about_up_closes_both_loops_better(name):
+    """The foot's bias about up from its still run without the run's first 2 s (the gyro settling
+    after the recording starts: short_walk's 1-s means -0.21, -0.11, -0.09 ... -0.02 deg/s): the
+    horizontal loop error falls on both walks, 0.047 -> 0.033 m (short) and 0.071 -> 0.064 m
+    (long); the short walk's error is a heading drift (docs/foot-terms.md, "Horizontal on the
+    x-io walks"), and the decomposition says most of it is left in the heading either way."""
+    from gnssmocap.estimator.metrics import loop_closure_fits
+
+    stream = import_imu(WALK.with_name(f"{name}.csv"), "foot_r").stream
+    est, _, dh = _drift(stream)
+    est_old, _, dh_old = _drift(stream, ["foot_bias_up_settle_s=0"])
+    assert est.converged and est_old.converged
+    assert dh < dh_old - 0.004, (dh, dh_old)  # measured 0.014 (short) / 0.007 m (long) better
+    bound = {"short_walk": 0.045, "long_walk": 0.09}[name]  # measured 0.033 / 0.064 m
+    assert dh < bound, dh
+    if name == "short_walk":
+        p = est_old.sensors["foot_r"].p_L
+        # the heading model explains the old error to ~1 cm (measured: 0.011 of 0.047 m left);
+        # the heading input is not used by the heading-drift fit
+        f = loop_closure_fits(est_old.t_s, p, np.zeros(len(p)), est_old.t_s[[0, -1]])
+        assert f["heading_left_m"] < 0.4 * f["C_m"], f
+        assert f["heading_rate_dps"] > 0.02, f  # measured +0.037 deg/s: our bias about up too low

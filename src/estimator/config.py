@@ -451,6 +451,13 @@ class EstimatorConfig:
     #: does not sway, but may settle after it is put down (x-io short_walk: 0.5-s means about up
     #: -0.28 -> -0.03 deg/s over its 14-s run; docs/foot-terms.md). False: the interval's mean
     foot_bias_up_from_run: bool = True
+    #: with ``foot_bias_up_from_run``: that run's first this many seconds are left out of the
+    #: mean about up when at least ``min_still_s`` (1 s) remain: the gyro settling after the
+    #: recording starts or the foot is put down (x-io short_walk: 1-s means about up -0.21,
+    #: -0.11, -0.09 ... -0.02 deg/s over its 14-s run; its 0.25-s means wander by 0.3-0.8 deg/s
+    #: in the first second and by 0.05 deg/s after 2 s). 2 s: the still interval's length
+    #: (``max_still_s``). 0 = the whole run (docs/foot-terms.md, "Horizontal on the x-io walks")
+    foot_bias_up_settle_s: float = 2.0
     terms: Terms = field(default_factory=Terms)
     sigmas: Sigmas = field(default_factory=Sigmas)
     robust: Robust = field(default_factory=Robust)
@@ -468,6 +475,8 @@ class EstimatorConfig:
             raise InputError(f"window must be >= 1, got {self.window}")
         if not (0 <= self.filter_calibrate_s < float("inf")):
             raise InputError(f"filter_calibrate_s must be >= 0 s (0 = off), got {self.filter_calibrate_s}")
+        if not (0 <= self.foot_bias_up_settle_s < float("inf")):
+            raise InputError(f"foot_bias_up_settle_s must be >= 0 s (0 = the whole run), got {self.foot_bias_up_settle_s}")
         if not (self.imu_max_gap_s > 0):
             raise InputError(f"imu_max_gap_s must be positive, got {self.imu_max_gap_s}")
         if not (0.5 <= self.rate_hz <= 100):

@@ -175,6 +175,7 @@ def preprocess_config(cfg: EstimatorConfig, sensor_segments: dict[str, str]):
         max_gap_s=cfg.imu_max_gap_s,
         stance=cfg.stance,
         bias_up_from_run="feet" if cfg.foot_bias_up_from_run else "none",
+        bias_up_settle_s=cfg.foot_bias_up_settle_s,
         stance_samples=cfg.terms.stance_samples != "off",
     )
 

@@ -104,6 +104,11 @@ class PreprocessConfig:
         -0.03 deg/s over a 14-s run; loop 0.114 -> 0.046 m with the restored weight shift,
         docs/foot-terms.md); a standing body's segments sway (simulated: 0.06-0.19 deg/s of
         error over a 20-s run). ``"all"``: every sensor (experiments); ``"none"``: the interval.
+    bias_up_settle_s: with ``bias_up_from_run``, the first this many seconds of the run are
+        left out of its mean about up when at least ``min_still_s`` remain (the gyro settling
+        after the recording starts or the foot is put down; default 2 s, the still interval's
+        length; x-io short_walk / long_walk 0.047 / 0.071 -> 0.033 / 0.064 m horizontally,
+        docs/foot-terms.md); 0: the whole run.
     max_gap_factor: a gap between IMU samples longer than this many median sample periods
         is reported in the log (the increments interpolate across it) and flagged.
     max_gap_s: a longer gap (a dropout, not a few lost packets) inside the processed span is
@@ -135,6 +140,7 @@ class PreprocessConfig:
     still_margin_s: float = STILL_MARGIN_S
     bias_still_s: float | None = None
     bias_up_from_run: str = "feet"
+    bias_up_settle_s: float = STILL_MAX_DURATION_S
     max_gap_factor: float = 5.0
     max_gap_s: float = 0.1
     contact_min_speed_mps: float = 1.0
@@ -149,6 +155,8 @@ class PreprocessConfig:
         for name in ("rate_hz", "sigma_hor_min_m", "sigma_vert_min_m", "sigma_speed_min_mps", "min_still_s", "max_still_s",
                      "max_gap_factor", "max_gap_s", "contact_min_speed_mps", "contact_reach_legs"):
             positive(name)
+        if isinstance(self.bias_up_settle_s, bool) or not (0 <= self.bias_up_settle_s < float("inf")):
+            raise InputError(f"must be >= 0 s, got {self.bias_up_settle_s!r}", field="preprocess.bias_up_settle_s")
         if self.max_still_s < self.min_still_s:
             raise InputError(f"max_still_s {self.max_still_s} < min_still_s {self.min_still_s}", field="preprocess.max_still_s")
         choices = {"interpolation": ("cubic", "linear"), "gnss_rule": ("next", "exact"), "mount_heading": ("mean", "pelvis"),
@@ -293,12 +301,15 @@ def _bias_up_from_run(bw: np.ndarray, n: str, s, m: np.ndarray, t: np.ndarray, c
     """The gyro-bias linearisation point ``bw`` (rad/s, sensor frame) with its component about
     "up" (the mean specific force of the still interval ``m``) replaced by the mean over the
     sensor's own whole first still run (``PreprocessConfig.bias_up_from_run``); unchanged when
-    the sensor has no still run of ``min_still_s``."""
+    the sensor has no still run of ``min_still_s``. The run's first ``bias_up_settle_s`` are left
+    out when at least ``min_still_s`` remain."""
     try:
         a, b = find_still_interval({n: s}, cfg.min_still_s, cfg.still, {n: offset_s}, None, t_from_s=t_from_s,
                                    margin_s=cfg.still_margin_s)
     except InputError:
         return bw
+    if cfg.bias_up_settle_s > 0 and b - a - cfg.bias_up_settle_s >= cfg.min_still_s:
+        a += cfg.bias_up_settle_s
     run = (t >= a) & (t <= b)
     up = np.mean(np.asarray(s.acc_S, float)[m], axis=0)
     up /= np.linalg.norm(up)
