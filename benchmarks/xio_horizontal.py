@@ -26,8 +26,9 @@ gaitmap's track (both cut at gaitmap's stances): the stride-direction difference
 the straight strides and over the turning ones (|turn| > 30 deg), the strides' length ratio, and
 the mean gyro bias about up of ours. ``PP:FIELD=VALUE`` replaces a field of the preprocessing
 configuration (as ``benchmarks/real_variants.py``); ``UPRUN:first|last|both|skip:S`` takes the foot's
-bias prior mean about up from its first still run (the default), its last (after the walk), both, or
-the first without its first S seconds (the settling after the foot is put down); ``UP:X`` adds X deg/s to the foot's gyro-bias
+bias prior mean about up from its whole first still run (the default before
+``foot_bias_up_settle_s``), its last (after the walk), both, or the first without its first S seconds
+(``skip:2`` = today's default); ``UP:X`` adds X deg/s to the foot's gyro-bias
 linearisation point about up (the bias prior's mean): how far the estimate follows says how much
 the data observe it. ``SPEC:S`` changes the imported stream first, S as ``benchmarks/xio_vertical.py``'s
 stream specs (``shift:MS``, ``rotg:AXIS:DEG``, ``rota:AXIS:DEG``, ``scaleg:AXIS:REL``, ``scalea:AXIS:REL``).
