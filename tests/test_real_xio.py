@@ -3,7 +3,8 @@
 The foot ends where it started, so |p_end - p_start| of the smoothed foot is the drift.
 Measured (``benchmarks/real.py``) before the foot terms: 0.261 m 3D, 0.138 m horizontal with the
 importer's clock (x-io: 0.082 m, gaitmap RtsKalman: 0.044 m); every row as a sample at the raw
-397.4 Hz rows-per-span rate: 0.407 m; today's default 0.046 m 3D, 0.045 m horizontal. Bounds: 0.35 m 3D / 0.25 m horizontal (~1.5 % / 1 % of the
+397.4 Hz rows-per-span rate: 0.407 m; today's default 0.033 m 3D, 0.033 m horizontal (0.047 / 0.047 m
+with the foot's bias about up over its whole still run, the gyro's settling kept). Bounds: 0.35 m 3D / 0.25 m horizontal (~1.5 % / 1 % of the
 23.5 m path, a third above what we measure), and the clock comparison by a clear margin.
 """
 
