@@ -29,14 +29,17 @@ def _compare(a, b):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("step", ["sqp", "structured"])
 @pytest.mark.parametrize("scenario", ["walking", "biking"])
-def test_smoother_reaches_ipopts_optimum(scenario):
+def test_smoother_reaches_ipopts_optimum(scenario, step):
     s = simulate(SimConfig(scenario=scenario, seed=5, still_s=3.0, duration_s=8.0 if scenario == "walking" else 32.0))
     sets = TIGHT + (["terms.contacts=false"] if scenario == "biking" else [])
     ref = api.estimate(s, EstimatorConfig().with_overrides(sets), codegen=False)
-    gn = api.estimate(s, EstimatorConfig().with_overrides(sets + ["solver_options.backend=gauss-newton"]), codegen=False)
+    gn = api.estimate(s, EstimatorConfig().with_overrides(sets + ["solver_options.backend=gauss-newton",
+                                                                    f"solver_options.gn_step={step}"]), codegen=False)
     assert ref.converged and gn.converged, (ref.stats.status, gn.stats.status)
     assert gn.stats.extra["backend"] == "gauss-newton" and gn.stats.extra["factorizations"] >= gn.stats.iterations
+    assert gn.stats.extra["gn_step"] == step  # the structured step found the instant blocks
     dcost, dstate = _compare(ref, gn)
     assert dcost < 1e-6
     assert dstate < 1e-4
@@ -97,12 +100,15 @@ def test_filter_window_reaches_ipopts_optimum(walk7, monkeypatch):
     assert other_minimum <= 2, other_minimum
 
 
-def test_non_convergence_is_reported(walk7):
+@pytest.mark.parametrize("step", ["sqp", "structured"])
+def test_non_convergence_is_reported(walk7, step):
     s = walk7
-    cfg = EstimatorConfig().with_overrides(["solver_options.backend=gauss-newton", "solver_options.max_iter=1"])
+    cfg = EstimatorConfig().with_overrides(["solver_options.backend=gauss-newton", "solver_options.max_iter=1",
+                                            f"solver_options.gn_step={step}"])
     est = api.estimate(s, cfg, codegen=False)
     assert not est.converged
     assert est.stats.status == "Maximum_Iterations_Exceeded" and est.stats.iterations == 1
+    assert est.stats.extra["gn_step"] == step
 
 
 def test_inequality_constraints_are_refused(walk7):
@@ -142,11 +148,13 @@ def _toy(n_inst: int):
     return nlp, y.ravel(), x0
 
 
-def test_constant_unknowns_as_a_bordered_block():
+@pytest.mark.parametrize("step", ["sqp", "structured"])
+def test_constant_unknowns_as_a_bordered_block(step):
     nlp, p, x0 = _toy(40)
     opts = SolverOptions(tol=1e-10, acceptable_tol=1e-9)
     x_i, _, _, st_i = run(make_solver(nlp, opts), nlp, x0, p)
-    x_g, lam_g, _, st_g = run(make_solver(nlp, SolverOptions(tol=1e-10, backend="gauss-newton")), nlp, x0, p)
+    x_g, lam_g, _, st_g = run(make_solver(nlp, SolverOptions(tol=1e-10, backend="gauss-newton", gn_step=step)), nlp, x0, p)
+    assert st_g.extra["gn_step"] == step  # structured: the blocks (40 x 2, 2 constants) inferred from the sparsity
     assert st_i.converged and st_g.converged
     assert abs(st_i.cost - st_g.cost) <= 1e-9 * st_i.cost
     assert np.max(np.abs(x_i - x_g)) < 1e-6
@@ -198,8 +206,15 @@ def test_inertia_correction_on_a_saddle():
     stages = [Stage("f", "f", "scalar", f, np.array([[0, 1]]), np.zeros((1, 0))),
               Stage("line", "line", "constraint", line, np.array([[0, 1]]), np.zeros((1, 0)))]
     nlp = AssembledNLP(2, 0, stages, hessian="exact")
+    nlp.instant_blocks = (1, 2)  # one instant of two variables (the structured step)
     x0 = np.array([0.3, 0.2])  # on the line, where the reduced Hessian is negative
-    x, _, _, st = run(make_solver(nlp, SolverOptions(tol=1e-10, backend="gauss-newton")), nlp, x0, np.zeros(0))
+    for step in ("sqp", "structured"):
+        x, _, _, st = run(make_solver(nlp, SolverOptions(tol=1e-10, backend="gauss-newton", gn_step=step)), nlp, x0, np.zeros(0))
+        assert st.extra["gn_step"] == step
+        _assert_saddle_escaped(x, st)
+
+
+def _assert_saddle_escaped(x, st):
     assert st.converged and st.extra["factorizations"] > st.iterations  # at least one inertia correction
     z0 = x[0]
     assert abs(z0 ** 3 - 2 * z0 + 0.5) < 1e-8 and 3 * z0 ** 2 > 2  # stationary, and a minimum
@@ -220,3 +235,100 @@ def test_step_option():
         cfg = EstimatorConfig().with_overrides(sets)
         spec = make_spec({"pelvis": "pelvis"}, "single", 3, cfg, False, None)
         assert spec.hessian == want, sets
+
+
+def _random_structured_nlp(N=12, nb=5, nc=3, seed=0):
+    """A random NLP with the smoother's structure: N instants of nb variables, nc constants
+    last; per instant a dense quadratic over the instant and the constants, a quadratic coupling
+    each instant with the next, two constraints (one also on a constant), and three couplings
+    between instants several apart (the stance-height pairs' kind)."""
+    rng = np.random.default_rng(seed)
+    n = N * nb + nc
+    const = np.arange(N * nb, n)
+    blocks = np.arange(N * nb).reshape(N, nb)
+    stages, pvals = [], []
+
+    def quad(name, var_idx, Hs):
+        nz = var_idx.shape[1]
+        z = ca.SX.sym("z", nz)
+        th = ca.SX.sym("th", 2 * nz + nz * nz)
+        f = ca.Function(name, [z, th], [0.0 * ca.sum1(z)])  # value unused by the quadratic kind
+        theta = np.array([np.concatenate([rng.standard_normal(nz), rng.standard_normal(nz), H.ravel(order="F")]) for H in Hs])
+        return f, theta
+
+    specs = []
+    A = [rng.standard_normal((nb + nc, nb + nc)) for _ in range(N)]
+    specs.append(("own", np.hstack([blocks, np.broadcast_to(const, (N, nc))]), [a @ a.T / N + 0.5 * np.eye(nb + nc) for a in A]))
+    C = [0.3 * rng.standard_normal((2 * nb, 2 * nb)) for _ in range(N - 1)]
+    specs.append(("next", np.hstack([blocks[:-1], blocks[1:]]), [(c + c.T) / 2 for c in C]))
+    far = np.array([[blocks[1, 2], blocks[5, 0]], [blocks[3, 4], blocks[9, 1]], [blocks[4, 1], blocks[11, 3]]])
+    specs.append(("far", far, [np.array([[0.2, -0.15], [-0.15, 0.2]])] * len(far)))
+    p_off = 0
+    for name, vi, Hs in specs:
+        f, theta = quad(name, vi, Hs)
+        nth = theta.shape[1]
+        stages.append(Stage(name, name, "quadratic", f, vi, p_off + np.arange(len(vi) * nth).reshape(len(vi), nth)))
+        pvals.append(theta.ravel())
+        p_off += len(vi) * nth
+    z = ca.SX.sym("z", nb + 1)
+    th = ca.SX.sym("th", 2 * (nb + 1))
+    g = ca.vertcat(ca.dot(th[: nb + 1], z) + 0.1 * ca.sumsqr(z[:2]), ca.dot(th[nb + 1 :], z) - 0.05 * z[3] * z[4])
+    cons = ca.Function("cons", [z, th], [g])
+    vi = np.hstack([blocks, np.full((N, 1), const[0])])
+    theta = rng.standard_normal((N, 2 * (nb + 1)))
+    stages.append(Stage("cons", "cons", "constraint", cons, vi, p_off + np.arange(theta.size).reshape(N, -1)))
+    pvals.append(theta.ravel())
+    nlp = AssembledNLP(n, p_off + theta.size, stages, hessian="exact")
+    nlp.instant_blocks = (N, nb)
+    return nlp, np.concatenate(pvals), rng.standard_normal(n), rng.standard_normal(nlp.n_g)
+
+
+def test_structured_solve_equals_the_sparse_kkt_solve():
+    """The structured step's refined solve (block-tridiagonal Cholesky, constants and far
+    couplings in the border, constraints eliminated per instant) equals a sparse LU solve of the
+    KKT matrix ``[H + delta I, J^T; J, 0]`` assembled from the same nonzeros, to 1e-9."""
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spla
+
+    nlp, p, x, lam = _random_structured_nlp()
+    gs = make_solver(nlp, SolverOptions(backend="gauss-newton", gn_step="structured"))
+    assert gs._skkt is not None and gs._skkt.n_far == 3 and gs._skkt.nc == 3
+    xd, pd = ca.DM(x), ca.DM(p)
+    h = np.asarray(gs.f_hess(xd, pd, 1.0, ca.DM(lam))).ravel()
+    _, j = gs.f_jac(xd, pd)
+    j = np.asarray(j).ravel()
+    n, m = nlp.n_x, nlp.n_g
+    Hu = sps.csc_matrix((h, np.asarray(gs.sp_H.row()), np.asarray(gs.sp_H.colind())), shape=(n, n))
+    H = (Hu + Hu.T - sps.diags(Hu.diagonal())).toarray()
+    Jm = sps.csc_matrix((j, gs._Jrow, gs._Jcolind), shape=(m, n)).toarray()
+    # the smallest delta that makes H + delta I positive definite on the null space, and more
+    Z = np.linalg.svd(Jm)[2][m:].T
+    delta = max(0.0, -float(np.linalg.eigvalsh(Z.T @ H @ Z).min())) + 0.5
+    assert gs._skkt.factor(h, j, delta)
+    rhs = np.random.default_rng(3).standard_normal(n + m)
+    y = gs._ldl_solver(h, j, delta)(rhs)
+    K = sps.csc_matrix(np.block([[H + delta * np.eye(n), Jm.T], [Jm, np.zeros((m, m))]]))
+    y_ref = spla.spsolve(K, rhs)
+    assert np.max(np.abs(y - y_ref)) <= 1e-9 * np.max(np.abs(y_ref))
+
+
+def test_structured_factor_is_the_inertia_test():
+    """The factorization fails exactly when H + delta I is not positive definite on the
+    constraints' null space (its Cholesky is the inertia test; no copy of a factor)."""
+    nlp, p, x, lam = _random_structured_nlp(seed=1)
+    gs = make_solver(nlp, SolverOptions(backend="gauss-newton", gn_step="structured"))
+    xd, pd = ca.DM(x), ca.DM(p)
+    h = np.asarray(gs.f_hess(xd, pd, 1.0, ca.DM(lam))).ravel()
+    _, j = gs.f_jac(xd, pd)
+    j = np.asarray(j).ravel()
+    n, m = nlp.n_x, nlp.n_g
+    import scipy.sparse as sps
+
+    Hu = sps.csc_matrix((h, np.asarray(gs.sp_H.row()), np.asarray(gs.sp_H.colind())), shape=(n, n))
+    H = (Hu + Hu.T - sps.diags(Hu.diagonal())).toarray()
+    Jm = sps.csc_matrix((j, gs._Jrow, gs._Jcolind), shape=(m, n)).toarray()
+    Z = np.linalg.svd(Jm)[2][m:].T
+    lo = float(np.linalg.eigvalsh(Z.T @ H @ Z).min())
+    for shift in (-1.0, -0.3, 0.3, 1.0):
+        # shift the reduced Hessian's smallest eigenvalue to `shift` (the static 1e-8 aside)
+        assert gs._skkt.factor(h, j, shift - lo) == (shift > 0), shift

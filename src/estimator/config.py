@@ -201,7 +201,7 @@ class Robust:
 #: libhsl and then crashes the process (segmentation fault), which loses the run
 LINEAR_SOLVERS = ("mumps", "spral", "ma27", "ma57", "ma77", "ma86", "pardiso")
 BACKENDS = ("ipopt", "gauss-newton")
-GN_STEPS = ("sqp", "gauss-newton")
+GN_STEPS = ("sqp", "structured", "gauss-newton")
 GNSS_ERROR_MODELS = ("white", "markov")
 
 

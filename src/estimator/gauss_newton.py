@@ -129,7 +129,8 @@ class GaussNewtonSolver:
         self.nlp = nlp
         self.name = name
         self.options = options
-        self.sqp = getattr(options, "gn_step", "sqp") == "sqp"
+        self.step = getattr(options, "gn_step", "sqp")
+        self.sqp = self.step in ("sqp", "structured")
         self.callback = callback
         fo = nlp.fun_options
         self.f_grad = fo["grad_f"]
@@ -147,6 +148,20 @@ class GaussNewtonSolver:
         colJ = np.repeat(np.arange(n), np.diff(cJ))
         self._lam0 = np.zeros(m)
         self._d_w_start = 0.0
+        self._skkt = None
+        self.structure_note = ""
+        self._t_factor = self._t_solve = 0.0
+        if self.step == "structured":
+            from gnssmocap.estimator.structured_kkt import StructureError, StructuredKKT
+
+            try:
+                self._skkt = StructuredKKT(n, m, rH, colH, rJ, colJ, getattr(nlp, "instant_blocks", None))
+            except StructureError as e:
+                # another structure (a constraint across instants, no time blocks): the SQP
+                # step's sparse LDL^T solves the same KKT system
+                self.structure_note = f"structured step unavailable ({e}); using gn_step = sqp"
+                print(f"note: {name}: {self.structure_note}", file=sys.stderr)
+                self.step = "sqp"
         if self.sqp:
             self._init_ldl(rH, colH, rJ, colJ)
         else:
@@ -209,7 +224,18 @@ class GaussNewtonSolver:
         K0u = self._kkt_upper(h_nz, j_nz, d_w, 0.0)
         dg = K0u.data[self._diag_slots]
         viol_tol = float(self.options.constr_viol_tol)
-        ldl = self._ldl
+        if self._skkt is not None:
+            skkt = self._skkt
+            Jm = sps.csc_matrix((j_nz, self._Jrow, self._Jcolind), shape=(self.m, self.n))
+
+            class _Base:  # the structured factor's regularised solve in the LDL^T's place
+                @staticmethod
+                def solve(r):
+                    return skkt.solve_kkt(r, j_nz, Jm)
+
+            ldl = _Base
+        else:
+            ldl = self._ldl
 
         def apply(y):
             return K0u @ y + K0u.T @ y - dg * y
@@ -217,6 +243,13 @@ class GaussNewtonSolver:
         n = self.n
 
         def solve(r: np.ndarray) -> np.ndarray:
+            ts = time.perf_counter()
+            try:
+                return refined(r)
+            finally:
+                self._t_solve += time.perf_counter() - ts
+
+        def refined(r: np.ndarray) -> np.ndarray:
             # each block refined to its own scale: the constraint rows' residual is what the
             # step leaves of the violation, so it must not hide under the gradient's magnitude
             # (relative, and for the constraint rows at most a thousandth of constr_viol_tol: a
@@ -254,8 +287,16 @@ class GaussNewtonSolver:
         k = 0
         while True:
             k += 1
-            D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
-            if D is not None and int(np.count_nonzero(D > 0)) == n:
+            tf = time.perf_counter()
+            if self._skkt is not None:
+                # the Cholesky of the block-tridiagonal primal system succeeds exactly when
+                # H + d_w I is positive definite on the null space (structured_kkt)
+                inertia_ok = self._skkt.factor(h_nz, j_nz, d_w)
+            else:
+                D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
+                inertia_ok = D is not None and int(np.count_nonzero(D > 0)) == n
+            self._t_factor += time.perf_counter() - tf
+            if inertia_ok:
                 kkt = self._ldl_solver(h_nz, j_nz, d_w)
                 return kkt(rhs), kkt, d_w, k
             d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
@@ -361,6 +402,8 @@ class GaussNewtonSolver:
         opt = self.options
         t0 = time.perf_counter()
         t_fun = 0.0
+        t_ls_total = 0.0
+        self._t_factor = self._t_solve = 0.0
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
@@ -497,6 +540,7 @@ class GaussNewtonSolver:
                 status = "Error_In_Step_Computation"
                 break
             t_fun += t_ls
+            t_ls_total += t_ls
             it += 1
             if not ok:
                 # no decrease of the merit function along a descent direction: at the level of
@@ -532,4 +576,11 @@ class GaussNewtonSolver:
             "cost": f,
             "stationarity": stat,
             "max_violation": viol,
+            "step": self.step,
+            # where the time went: the KKT factorizations (with their inertia trials), the
+            # refined solves (steps and second-order corrections), the line search's function
+            # evaluations (part of t_function_s)
+            "t_factor_s": self._t_factor,
+            "t_solve_s": self._t_solve,
+            "t_line_search_s": t_ls_total,
         }

@@ -77,6 +77,9 @@ class Problem:
         self.stages: list[Stage] = []
         self._build_stages()
         self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian, functions=functions)
+        # the time blocks of the decision vector (instants x states per instant; the constants
+        # after them), for the Gauss-Newton backend's structured step
+        self.nlp.instant_blocks = (self.layout.n_inst, self.layout.per_step)
 
     # -- structure -------------------------------------------------------------------------
     def _add(self, name: str, term: str, kind: str, fun: ca.Function, var_idx, width: int, lbg=None, ubg=None, loss=None):
