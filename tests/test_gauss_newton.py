@@ -332,3 +332,22 @@ def test_structured_factor_is_the_inertia_test():
     for shift in (-1.0, -0.3, 0.3, 1.0):
         # shift the reduced Hessian's smallest eigenvalue to `shift` (the static 1e-8 aside)
         assert gs._skkt.factor(h, j, shift - lo) == (shift > 0), shift
+
+
+def test_structured_step_falls_back_without_the_structure(capfd):
+    """A constraint row across two instants breaks the per-instant elimination: the structured
+    step says so in one line and solves with the SQP step's sparse LDL^T instead (same result)."""
+    nlp, p, x0 = _toy(20)
+    z = ca.SX.sym("z", 2)
+    link = ca.Function("link", [z, ca.SX.sym("t", 0)], [z[0] - z[1] - 0.01])
+    stages = list(nlp.stages) + [Stage("link", "link", "constraint", link, np.array([[0, 2]]), np.zeros((1, 0)))]
+    nlp2 = AssembledNLP(nlp.n_x, nlp.n_p, stages, hessian="gauss-newton")
+    nlp2.instant_blocks = (20, 2)
+    sol = {}
+    for step in ("sqp", "structured"):
+        x, _, _, st = run(make_solver(nlp2, SolverOptions(tol=1e-10, backend="gauss-newton", gn_step=step)), nlp2, x0, p)
+        assert st.converged and st.extra["gn_step"] == "sqp"
+        sol[step] = x
+    err = capfd.readouterr().err
+    assert err.count("structured step unavailable") == 1 and "more than one instant" in err, err
+    assert np.max(np.abs(sol["sqp"] - sol["structured"])) < 1e-12

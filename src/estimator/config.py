@@ -264,8 +264,12 @@ class SolverOptions:
         allocates 5x what MUMPS uses and faults it in at every factorization; docs/solver.md).
     gn_step: the Gauss-Newton backend's step: ``sqp`` (default: exact SQP, the constraints'
         curvature in the Hessian, the KKT matrix factorised by an inertia-revealing LDL^T and
-        regularised like IPOPT's) or ``gauss-newton`` (the constraints linearised, a banded LU;
-        linear convergence where the multipliers are large, docs/solver.md).
+        regularised like IPOPT's), ``structured`` (the same SQP step, its KKT system solved as
+        a block-tridiagonal Cholesky over the instants with the constants and the far couplings
+        in a bordered block, whose failure is the inertia test; ``structured_kkt``; a problem
+        without that structure falls back to ``sqp``) or ``gauss-newton`` (the constraints
+        linearised, a banded LU; linear convergence where the multipliers are large,
+        docs/solver.md).
     codegen: evaluate the stage functions from generated C (compiled once per stage and
         cached, ``gnssmocap.estimator.codegen``); without a C compiler the run falls back to
         in-process functions with a one-line note. ``$GNSSMOCAP_CODEGEN=off`` switches it off

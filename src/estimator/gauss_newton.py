@@ -22,6 +22,13 @@ with J the constraint Jacobian and, per ``solver_options.gn_step``:
   the steps become full). Iterative refinement against the unregularised matrix, each block to
   its own scale, removes the static regularisation. Quadratic convergence near a regular
   optimum.
+- ``"structured"``: the ``"sqp"`` step (same Hessian, inertia correction, line search and
+  termination) with the KKT system solved on the problem's structure
+  (``gnssmocap.estimator.structured_kkt``): the constraints eliminated per instant in the
+  quasi-definite form, the primal system ``H + delta I + J^T J / eps`` factorised as a
+  block-tridiagonal Cholesky over the instants with the constants and the few couplings
+  between instants further apart in a bordered block; a failed Cholesky is the inertia test
+  (delta raised). A problem without that structure falls back to ``"sqp"`` with a note.
 - ``"gauss-newton"``: H the assembled Gauss-Newton Hessian of the cost (J_r^T J_r for the
   least-squares stages, the IRLS weight for robust ones, the quadratic stages' own matrix; the
   constraints linearised, their curvature left out), delta raised only when the step is not a
@@ -150,7 +157,7 @@ class GaussNewtonSolver:
         self._d_w_start = 0.0
         self._skkt = None
         self.structure_note = ""
-        self._t_factor = self._t_solve = 0.0
+        self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
         if self.step == "structured":
             from gnssmocap.estimator.structured_kkt import StructureError, StructuredKKT
 
@@ -243,11 +250,12 @@ class GaussNewtonSolver:
         n = self.n
 
         def solve(r: np.ndarray) -> np.ndarray:
-            ts = time.perf_counter()
+            ts, cs = time.perf_counter(), time.process_time()
             try:
                 return refined(r)
             finally:
                 self._t_solve += time.perf_counter() - ts
+                self._c_solve += time.process_time() - cs
 
         def refined(r: np.ndarray) -> np.ndarray:
             # each block refined to its own scale: the constraint rows' residual is what the
@@ -287,7 +295,7 @@ class GaussNewtonSolver:
         k = 0
         while True:
             k += 1
-            tf = time.perf_counter()
+            tf, cf = time.perf_counter(), time.process_time()
             if self._skkt is not None:
                 # the Cholesky of the block-tridiagonal primal system succeeds exactly when
                 # H + d_w I is positive definite on the null space (structured_kkt)
@@ -296,6 +304,7 @@ class GaussNewtonSolver:
                 D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
                 inertia_ok = D is not None and int(np.count_nonzero(D > 0)) == n
             self._t_factor += time.perf_counter() - tf
+            self._c_factor += time.process_time() - cf
             if inertia_ok:
                 kkt = self._ldl_solver(h_nz, j_nz, d_w)
                 return kkt(rhs), kkt, d_w, k
@@ -403,7 +412,8 @@ class GaussNewtonSolver:
         t0 = time.perf_counter()
         t_fun = 0.0
         t_ls_total = 0.0
-        self._t_factor = self._t_solve = 0.0
+        c0 = time.process_time()
+        self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
@@ -583,4 +593,8 @@ class GaussNewtonSolver:
             "t_factor_s": self._t_factor,
             "t_solve_s": self._t_solve,
             "t_line_search_s": t_ls_total,
+            # the same in CPU seconds of the process (a loaded machine inflates the wall times)
+            "cpu_s": time.process_time() - c0,
+            "cpu_factor_s": self._c_factor,
+            "cpu_solve_s": self._c_solve,
         }
