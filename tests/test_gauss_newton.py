@@ -61,7 +61,8 @@ def test_filter_reaches_ipopts_estimates(walk7):
 
 
 @pytest.mark.slow
-def test_filter_window_reaches_ipopts_optimum(walk7, monkeypatch):
+@pytest.mark.parametrize("step", ["sqp", "structured"])
+def test_filter_window_reaches_ipopts_optimum(walk7, monkeypatch, step):
     """Every window of an IPOPT filter run, solved again from the same warm start by both
     backends to a tight tolerance: the Gauss-Newton backend converges on every window and
     reaches IPOPT's optimum (objective 1e-6 relative, states 1e-4, constraints 1e-8), or a
@@ -85,11 +86,12 @@ def test_filter_window_reaches_ipopts_optimum(walk7, monkeypatch):
     for nlp, x0, p in windows:
         if id(nlp) not in solvers:
             solvers[id(nlp)] = (make_solver(nlp, SolverOptions(tol=1e-9)),
-                                make_solver(nlp, SolverOptions(tol=1e-9, backend="gauss-newton")))
+                                make_solver(nlp, SolverOptions(tol=1e-9, backend="gauss-newton", gn_step=step)))
         si, sg = solvers[id(nlp)]
         x_i, _, _, st_i = run(si, nlp, x0, p, cost_terms=False)
         x_g, _, _, st_g = run(sg, nlp, x0, p, cost_terms=False)
         assert st_i.converged and st_g.converged, (st_i.status, st_g.status)
+        assert st_g.extra["gn_step"] == step
         assert st_g.max_violation < 1e-8
         dcost = (st_g.cost - st_i.cost) / abs(st_i.cost)
         assert dcost < 1e-6, dcost  # never a worse point than IPOPT's

@@ -649,7 +649,7 @@ def _combine_passes(passes, build_s: float, t_start: float) -> SolveStats:
     stats.build_s = build_s
     stats.wall_s = time.perf_counter() - t_start
     for key in ("factorizations", "t_factor_s", "t_solve_s", "t_line_search_s", "cpu_s", "cpu_factor_s",
-                "cpu_solve_s"):  # the Gauss-Newton backend's
+                "cpu_solve_s", "ldl_fallbacks"):  # the Gauss-Newton backend's
         if all(key in st.extra for st in passes):
             stats.extra[key] = sum(st.extra[key] for st in passes)
     if len(passes) > 1:

@@ -158,6 +158,7 @@ class GaussNewtonSolver:
         self._skkt = None
         self.structure_note = ""
         self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
+        self._n_fallback = 0
         if self.step == "structured":
             from gnssmocap.estimator.structured_kkt import StructureError, StructuredKKT
 
@@ -225,13 +226,14 @@ class GaussNewtonSolver:
             return None
         return D
 
-    def _ldl_solver(self, h_nz, j_nz, d_w: float):
+    def _ldl_solver(self, h_nz, j_nz, d_w: float, structured: bool = True):
         """The solve function of ``[H + d_w I, J^T; J, 0]`` from the factorised regularised
-        matrix, refined against the unregularised one."""
+        matrix (the structured factor when there is one and ``structured``, else the LDL^T),
+        refined against the unregularised one; ``solve.met``: the last solve met its target."""
         K0u = self._kkt_upper(h_nz, j_nz, d_w, 0.0)
         dg = K0u.data[self._diag_slots]
         viol_tol = float(self.options.constr_viol_tol)
-        if self._skkt is not None:
+        if self._skkt is not None and structured:
             skkt = self._skkt
             Jm = sps.csc_matrix((j_nz, self._Jrow, self._Jcolind), shape=(self.m, self.n))
 
@@ -272,9 +274,12 @@ class GaussNewtonSolver:
                 e_c = float(np.max(np.abs(res[n:]), initial=0.0))
                 err = max(e_x / max(tol_x, 1e-300), e_c / tol_c)
                 if err <= 1.0 or err > 0.5 * last:  # met, or stalled at rounding
+                    solve.met = err <= 1.0
                     break
                 last = err
                 y = y + ldl.solve(res)
+            else:
+                solve.met = False
             return y
 
         def curvature(dx: np.ndarray) -> float:
@@ -307,7 +312,25 @@ class GaussNewtonSolver:
             self._c_factor += time.process_time() - cf
             if inertia_ok:
                 kkt = self._ldl_solver(h_nz, j_nz, d_w)
-                return kkt(rhs), kkt, d_w, k
+                sol = kkt(rhs)
+                if self._skkt is not None and not kkt.met:
+                    # the primal Schur form's conditioning (P = H + J^T J / eps) left the refined
+                    # solve short of its target (a window whose prior makes H ~1e11 stiffer in
+                    # some directions than in others): this step by the sparse LDL^T instead
+                    self._n_fallback += 1
+                    k += 1
+                    tf, cf = time.perf_counter(), time.process_time()
+                    D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
+                    self._t_factor += time.perf_counter() - tf
+                    self._c_factor += time.process_time() - cf
+                    if D is None or int(np.count_nonzero(D > 0)) != n:
+                        d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
+                        if d_w > DELTA_W_MAX:
+                            return None, None, d_w, k
+                        continue
+                    kkt = self._ldl_solver(h_nz, j_nz, d_w, structured=False)
+                    sol = kkt(rhs)
+                return sol, kkt, d_w, k
             d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
             if d_w > DELTA_W_MAX:
                 return None, None, d_w, k
@@ -414,6 +437,7 @@ class GaussNewtonSolver:
         t_ls_total = 0.0
         c0 = time.process_time()
         self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
+        self._n_fallback = 0
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
@@ -597,4 +621,7 @@ class GaussNewtonSolver:
             "cpu_s": time.process_time() - c0,
             "cpu_factor_s": self._c_factor,
             "cpu_solve_s": self._c_solve,
+            # structured step: the steps its refined solve could not meet the target for, solved
+            # by the sparse LDL^T instead
+            "ldl_fallbacks": self._n_fallback,
         }

@@ -208,7 +208,8 @@ def run(solver: ca.Function, nlp, x0, p, lbx=None, ubx=None, lam_x0=None, lam_g0
             extra={"backend": "gauss-newton", "factorizations": info["factorizations"], "gn_step": info["step"],
                    "t_factor_s": info["t_factor_s"], "t_solve_s": info["t_solve_s"],
                    "t_line_search_s": info["t_line_search_s"], "cpu_s": info["cpu_s"],
-                   "cpu_factor_s": info["cpu_factor_s"], "cpu_solve_s": info["cpu_solve_s"]},
+                   "cpu_factor_s": info["cpu_factor_s"], "cpu_solve_s": info["cpu_solve_s"],
+                   "ldl_fallbacks": info["ldl_fallbacks"]},
         )
         return x, lam_g, np.zeros(nlp.n_x), stats
     args = {"x0": x0, "p": p, "lbg": nlp.lbg, "ubg": nlp.ubg}
