@@ -274,12 +274,12 @@ class GaussNewtonSolver:
                 e_c = float(np.max(np.abs(res[n:]), initial=0.0))
                 err = max(e_x / max(tol_x, 1e-300), e_c / tol_c)
                 if err <= 1.0 or err > 0.5 * last:  # met, or stalled at rounding
-                    solve.met = err <= 1.0
+                    solve.met, solve.err = err <= 1.0, err
                     break
                 last = err
                 y = y + ldl.solve(res)
             else:
-                solve.met = False
+                solve.met, solve.err = False, last
             return y
 
         def curvature(dx: np.ndarray) -> float:
@@ -316,20 +316,19 @@ class GaussNewtonSolver:
                 if self._skkt is not None and not kkt.met:
                     # the primal Schur form's conditioning (P = H + J^T J / eps) left the refined
                     # solve short of its target (a window whose prior makes H ~1e11 stiffer in
-                    # some directions than in others): this step by the sparse LDL^T instead
+                    # some directions than in others): the step by the sparse LDL^T too, and the
+                    # one whose KKT residual is closer to the target taken
                     self._n_fallback += 1
                     k += 1
                     tf, cf = time.perf_counter(), time.process_time()
                     D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
                     self._t_factor += time.perf_counter() - tf
                     self._c_factor += time.process_time() - cf
-                    if D is None or int(np.count_nonzero(D > 0)) != n:
-                        d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
-                        if d_w > DELTA_W_MAX:
-                            return None, None, d_w, k
-                        continue
-                    kkt = self._ldl_solver(h_nz, j_nz, d_w, structured=False)
-                    sol = kkt(rhs)
+                    if D is not None and int(np.count_nonzero(D > 0)) == n:
+                        kkt_l = self._ldl_solver(h_nz, j_nz, d_w, structured=False)
+                        sol_l = kkt_l(rhs)
+                        if kkt_l.err < kkt.err:  # at the rounding floor either may be the closer
+                            sol, kkt = sol_l, kkt_l
                 return sol, kkt, d_w, k
             d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
             if d_w > DELTA_W_MAX:
