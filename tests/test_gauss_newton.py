@@ -236,7 +236,8 @@ def test_step_option():
         SolverOptions(gn_step="newton")
     for sets, want in ((["solver_options.backend=gauss-newton"], "exact"),
                        (["solver_options.backend=gauss-newton", "solver_options.gn_step=gauss-newton"], "gauss-newton"),
-                       (["solver_options.backend=gauss-newton", "solver_options.hessian=gauss-newton"], "gauss-newton")):
+                       (["solver_options.backend=gauss-newton", "solver_options.hessian=gauss-newton"], "gauss-newton"),
+                       (["solver_options.backend=gauss-newton", "solver_options.gn_step=structured"], "exact")):
         cfg = EstimatorConfig().with_overrides(sets)
         spec = make_spec({"pelvis": "pelvis"}, "single", 3, cfg, False, None)
         assert spec.hessian == want, sets
