@@ -22,6 +22,13 @@ with J the constraint Jacobian and, per ``solver_options.gn_step``:
   the steps become full). Iterative refinement against the unregularised matrix, each block to
   its own scale, removes the static regularisation. Quadratic convergence near a regular
   optimum.
+- ``"structured"``: the ``"sqp"`` step (same Hessian, inertia correction, line search and
+  termination) with the KKT system solved on the problem's structure
+  (``gnssmocap.estimator.structured_kkt``): the constraints eliminated per instant in the
+  quasi-definite form, the primal system ``H + delta I + J^T J / eps`` factorised as a
+  block-tridiagonal Cholesky over the instants with the constants and the few couplings
+  between instants further apart in a bordered block; a failed Cholesky is the inertia test
+  (delta raised). A problem without that structure falls back to ``"sqp"`` with a note.
 - ``"gauss-newton"``: H the assembled Gauss-Newton Hessian of the cost (J_r^T J_r for the
   least-squares stages, the IRLS weight for robust ones, the quadratic stages' own matrix; the
   constraints linearised, their curvature left out), delta raised only when the step is not a
@@ -129,7 +136,8 @@ class GaussNewtonSolver:
         self.nlp = nlp
         self.name = name
         self.options = options
-        self.sqp = getattr(options, "gn_step", "sqp") == "sqp"
+        self.step = getattr(options, "gn_step", "sqp")
+        self.sqp = self.step in ("sqp", "structured")
         self.callback = callback
         fo = nlp.fun_options
         self.f_grad = fo["grad_f"]
@@ -147,6 +155,21 @@ class GaussNewtonSolver:
         colJ = np.repeat(np.arange(n), np.diff(cJ))
         self._lam0 = np.zeros(m)
         self._d_w_start = 0.0
+        self._skkt = None
+        self.structure_note = ""
+        self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
+        self._n_fallback = 0
+        if self.step == "structured":
+            from gnssmocap.estimator.structured_kkt import StructureError, StructuredKKT
+
+            try:
+                self._skkt = StructuredKKT(n, m, rH, colH, rJ, colJ, getattr(nlp, "instant_blocks", None))
+            except StructureError as e:
+                # another structure (a constraint across instants, no time blocks): the SQP
+                # step's sparse LDL^T solves the same KKT system
+                self.structure_note = f"structured step unavailable ({e}); using gn_step = sqp"
+                print(f"note: {name}: {self.structure_note}", file=sys.stderr)
+                self.step = "sqp"
         if self.sqp:
             self._init_ldl(rH, colH, rJ, colJ)
         else:
@@ -203,13 +226,25 @@ class GaussNewtonSolver:
             return None
         return D
 
-    def _ldl_solver(self, h_nz, j_nz, d_w: float):
+    def _ldl_solver(self, h_nz, j_nz, d_w: float, structured: bool = True):
         """The solve function of ``[H + d_w I, J^T; J, 0]`` from the factorised regularised
-        matrix, refined against the unregularised one."""
+        matrix (the structured factor when there is one and ``structured``, else the LDL^T),
+        refined against the unregularised one; ``solve.met``: the last solve met its target."""
         K0u = self._kkt_upper(h_nz, j_nz, d_w, 0.0)
         dg = K0u.data[self._diag_slots]
         viol_tol = float(self.options.constr_viol_tol)
-        ldl = self._ldl
+        if self._skkt is not None and structured:
+            skkt = self._skkt
+            Jm = sps.csc_matrix((j_nz, self._Jrow, self._Jcolind), shape=(self.m, self.n))
+
+            class _Base:  # the structured factor's regularised solve in the LDL^T's place
+                @staticmethod
+                def solve(r):
+                    return skkt.solve_kkt(r, j_nz, Jm)
+
+            ldl = _Base
+        else:
+            ldl = self._ldl
 
         def apply(y):
             return K0u @ y + K0u.T @ y - dg * y
@@ -217,6 +252,14 @@ class GaussNewtonSolver:
         n = self.n
 
         def solve(r: np.ndarray) -> np.ndarray:
+            ts, cs = time.perf_counter(), time.process_time()
+            try:
+                return refined(r)
+            finally:
+                self._t_solve += time.perf_counter() - ts
+                self._c_solve += time.process_time() - cs
+
+        def refined(r: np.ndarray) -> np.ndarray:
             # each block refined to its own scale: the constraint rows' residual is what the
             # step leaves of the violation, so it must not hide under the gradient's magnitude
             # (relative, and for the constraint rows at most a thousandth of constr_viol_tol: a
@@ -231,9 +274,12 @@ class GaussNewtonSolver:
                 e_c = float(np.max(np.abs(res[n:]), initial=0.0))
                 err = max(e_x / max(tol_x, 1e-300), e_c / tol_c)
                 if err <= 1.0 or err > 0.5 * last:  # met, or stalled at rounding
+                    solve.met, solve.err = err <= 1.0, err
                     break
                 last = err
                 y = y + ldl.solve(res)
+            else:
+                solve.met, solve.err = False, last
             return y
 
         def curvature(dx: np.ndarray) -> float:
@@ -254,10 +300,36 @@ class GaussNewtonSolver:
         k = 0
         while True:
             k += 1
-            D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
-            if D is not None and int(np.count_nonzero(D > 0)) == n:
+            tf, cf = time.perf_counter(), time.process_time()
+            if self._skkt is not None:
+                # the Cholesky of the block-tridiagonal primal system succeeds exactly when
+                # H + d_w I is positive definite on the null space (structured_kkt)
+                inertia_ok = self._skkt.factor(h_nz, j_nz, d_w)
+            else:
+                D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
+                inertia_ok = D is not None and int(np.count_nonzero(D > 0)) == n
+            self._t_factor += time.perf_counter() - tf
+            self._c_factor += time.process_time() - cf
+            if inertia_ok:
                 kkt = self._ldl_solver(h_nz, j_nz, d_w)
-                return kkt(rhs), kkt, d_w, k
+                sol = kkt(rhs)
+                if self._skkt is not None and not kkt.met:
+                    # the primal Schur form's conditioning (P = H + J^T J / eps) left the refined
+                    # solve short of its target (a window whose prior makes H ~1e11 stiffer in
+                    # some directions than in others): the step by the sparse LDL^T too, and the
+                    # one whose KKT residual is closer to the target taken
+                    self._n_fallback += 1
+                    k += 1
+                    tf, cf = time.perf_counter(), time.process_time()
+                    D = self._factor_ldl(self._kkt_upper(h_nz, j_nz, d_w + LDL_REG_X, LDL_REG_C))
+                    self._t_factor += time.perf_counter() - tf
+                    self._c_factor += time.process_time() - cf
+                    if D is not None and int(np.count_nonzero(D > 0)) == n:
+                        kkt_l = self._ldl_solver(h_nz, j_nz, d_w, structured=False)
+                        sol_l = kkt_l(rhs)
+                        if kkt_l.err < kkt.err:  # at the rounding floor either may be the closer
+                            sol, kkt = sol_l, kkt_l
+                return sol, kkt, d_w, k
             d_w = d_w_first_raise if d_w == 0.0 else d_w * kappa
             if d_w > DELTA_W_MAX:
                 return None, None, d_w, k
@@ -361,6 +433,10 @@ class GaussNewtonSolver:
         opt = self.options
         t0 = time.perf_counter()
         t_fun = 0.0
+        t_ls_total = 0.0
+        c0 = time.process_time()
+        self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
+        self._n_fallback = 0
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
@@ -497,6 +573,7 @@ class GaussNewtonSolver:
                 status = "Error_In_Step_Computation"
                 break
             t_fun += t_ls
+            t_ls_total += t_ls
             it += 1
             if not ok:
                 # no decrease of the merit function along a descent direction: at the level of
@@ -532,4 +609,18 @@ class GaussNewtonSolver:
             "cost": f,
             "stationarity": stat,
             "max_violation": viol,
+            "step": self.step,
+            # where the time went: the KKT factorizations (with their inertia trials), the
+            # refined solves (steps and second-order corrections), the line search's function
+            # evaluations (part of t_function_s)
+            "t_factor_s": self._t_factor,
+            "t_solve_s": self._t_solve,
+            "t_line_search_s": t_ls_total,
+            # the same in CPU seconds of the process (a loaded machine inflates the wall times)
+            "cpu_s": time.process_time() - c0,
+            "cpu_factor_s": self._c_factor,
+            "cpu_solve_s": self._c_solve,
+            # structured step: the steps its refined solve could not meet the target for, solved
+            # by the sparse LDL^T instead
+            "ldl_fallbacks": self._n_fallback,
         }
