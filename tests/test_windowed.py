@@ -66,8 +66,10 @@ def test_windows_on_consistent_data_reproduce_the_full_solve(noise_free):
         assert d.max() < 0.01, (seg, d.max())
     assert win.stats.max_violation < 1e-6
     assert any("overlapping windows" in line for line in win.log)
-    # the stance-height pairs across a seam are not in its prior, and the log says what that costs
-    assert any("left out of the seams' priors" in line and "above_s = 0" in line for line in win.log)
+    # the stance-height pairs across a seam are carried by its prior, and the log says so
+    assert any("stance-height pairs across the seams carried" in line for line in win.log)
+    assert len(win.stats.extra["seam_jump_v_m"]) == len(win.stats.extra["windows"]) - 1
+    assert max(win.stats.extra["seam_jump_v_m"]) < 0.01
 
 
 def test_batched_seam_elimination_equals_the_filter_chain(noise_free):
@@ -78,7 +80,7 @@ def test_batched_seam_elimination_equals_the_filter_chain(noise_free):
     keep = {}
     E.run_smoother(noise_free, slice_preprocessed(pre, 0, 40), cfg, dims, set_name, seg, chain, keep=keep)
     prob, x, p = keep["problem"], keep["x"], keep["p"]
-    prior, _ = marginalize_span(prob, x, p, 6, first_window=True)
+    prior, _, _ = marginalize_span(prob, x, p, 6, first_window=True)
     ref = None
     for j in range(6):
         ref = marginalize_instant(prob, x, p, j, ref, drop_ba_priors=(j == 0))
@@ -125,6 +127,34 @@ def test_one_linearisation_serves_the_filters_three_eliminations(noise_free):
     np.testing.assert_allclose(cov, ref, rtol=1e-3, atol=10 * amplified * np.abs(ref).max())
 
 
+def test_kept_functionals_are_the_constrained_gaussians_marginal():
+    """``_keep_functionals`` (a seam's stance height kept out of its instant's elimination):
+    the information and gradient of (the remaining variables, k = E^T d_0) equal the inverse
+    of the constrained Gaussian's covariance of (rest, k) and its mean's image, computed
+    directly (covariance N (N^T Lam N)^-1 N^T over the constraints' null space N)."""
+    from gnssmocap.estimator.windowed import _keep_functionals
+
+    rng = np.random.default_rng(3)
+    n0, nr, nc = 9, 5, 3
+    n = n0 + nr
+    B = rng.standard_normal((n + 4, n))
+    Lam, g = B.T @ B, rng.standard_normal(n)
+    A0 = rng.standard_normal((nc, n0))
+    for m in (0, 1, 2):
+        E = np.zeros((n0, m))
+        E[[2, 7][:m], np.arange(m)] = 1.0
+        Lm, gm = _keep_functionals(Lam, g, A0, n0, E)
+        N = null_space(np.hstack([A0, np.zeros((nc, nr))]), n)
+        Sig = N @ np.linalg.inv(N.T @ Lam @ N) @ N.T
+        mu = -Sig @ g
+        M = np.zeros((nr + m, n))
+        M[:nr, n0:] = np.eye(nr)
+        M[nr:, :n0] = E.T
+        ref = np.linalg.inv(M @ Sig @ M.T)
+        np.testing.assert_allclose(Lm, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+        np.testing.assert_allclose(gm, -ref @ (M @ mu), rtol=1e-7, atol=1e-9 * np.abs(gm).max())
+
+
 def test_a_window_that_does_not_converge_makes_the_estimate_not_converged(noise_free, tmp_path):
     cfg = EstimatorConfig(smoother_windows=SMALL, solver_options=SolverOptions(max_iter=2))
     est = api.estimate(noise_free, cfg)
@@ -163,6 +193,29 @@ def test_sweeps_bring_noisy_windows_to_the_full_solve(tmp_path):
     assert diff[1] > 0.5  # the forward-only fixed-lag smoother is not the full solve
     assert diff[2] < diff[1] / 10
     assert diff[3] < 0.02
+
+
+@pytest.mark.slow
+def test_carried_stance_heights_keep_the_full_solves_level():
+    """Noisy 60 s walk, 20 s windows: the stance-height pairs hold the feet's (and so the
+    body's) height level from stance to stance over the whole recording. Carried across the
+    seams (each foot's last stance height before a seam a state of the seam prior, the pair a
+    factor of the next window) the windows keep the full solve's level; dropped (the form
+    before, ``seam_heights = "dropped"``) each window takes its level from its own GNSS heights,
+    a step at every seam."""
+    s = simulate(SimConfig(scenario="walking", seed=0, duration_s=60.0))
+    full = api.estimate(s, EstimatorConfig(smoother_windows=SmootherWindows(above_s=0.0)))
+    dv, jumps = {}, {}
+    for mode in ("carried", "dropped"):
+        e = api.estimate(s, EstimatorConfig(smoother_windows=SmootherWindows(above_s=1.0, length_s=20.0, overlap_s=8.0,
+                                                                             seam_heights=mode)))
+        assert e.converged, e.stats.status
+        d = full.segments["pelvis"].p_L[:, 2] - e.segments["pelvis"].p_L[:, 2]
+        dv[mode] = float(np.sqrt(np.mean(d * d)))
+        jumps[mode] = max(e.stats.extra["seam_jump_v_m"])
+    assert dv["carried"] < 0.03, dv
+    assert dv["dropped"] > 4 * dv["carried"], dv
+    assert jumps["dropped"] > 3 * jumps["carried"], jumps
 
 
 @pytest.mark.slow

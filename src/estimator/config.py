@@ -360,9 +360,15 @@ class SmootherWindows:
     #: the barrier parameter from ``warm_mu_init``); off: the primal point only
     warm_duals: bool = False
     warm_mu_init: float = 1e-6
+    #: the stance-height pairs across a seam: "carried" (each foot's last stance height before
+    #: the seam a state of the seam prior, the pair a factor of the next window: the windows
+    #: hold the full solve's height level) or "dropped" (the behaviour before: left out of the
+    #: priors, each window's level from its own GNSS heights; docs/solver.md)
+    seam_heights: str = "carried"
 
     def __post_init__(self) -> None:
         _choice("smoother_windows.resume", self.resume, ("on", "off"))
+        _choice("smoother_windows.seam_heights", self.seam_heights, ("carried", "dropped"))
         if not (self.warm_mu_init > 0):
             raise InputError(f"smoother_windows.warm_mu_init must be > 0, got {self.warm_mu_init}")
         if not (self.above_s >= 0):

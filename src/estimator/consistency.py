@@ -22,7 +22,10 @@ recomputed at the estimated trajectory, in numpy, from the same models as the MA
   foot); a subject given 80 % of their height gives 34 — the body model, the mounts or the data
   cannot be reconciled;
 - the share of GNSS epochs rejected and the longest run of consecutive rejected epochs (s);
-- the largest constraint violation of the solve.
+- the largest constraint violation of the solve;
+- the windowed smoother (``estimator.windowed``): the largest vertical jump of a sensor's
+  position at an output seam between the two windows' solutions (``seam_jump_v_m``), where a
+  window whose height level the seam prior did not carry steps off its neighbour.
 
 Under the model every whitened residual has unit variance, so each mean square per dof is
 expected to be about 1 (less for a smoother, which fits the data it is judged on). A result
@@ -66,6 +69,9 @@ class ConsistencyConfig:
     max_violation: largest constraint violation of the solution. Default 1e-6 (the solver is
         asked for 1e-8: joint gaps in m, quaternion norms).
     window_s: the GNSS window (s). Default 10 s.
+    seam_jump_max_m: the windowed smoother's largest vertical step at a seam between two
+        windows (m). Default SEAMJUMP (docs/solver.md, "Hour-long sessions": carried seam heights
+        measured 2 mm-2 cm on 240 s walks, the dropped pairs 0.x m).
     enabled: False skips the check (the report is still written, marked not checked).
     """
 
@@ -78,6 +84,7 @@ class ConsistencyConfig:
     rejected_share_max: float = 0.2
     max_violation: float = 1e-6
     window_s: float = 10.0
+    seam_jump_max_m: float = 0.1
     enabled: bool = True
 
     def __post_init__(self) -> None:
@@ -112,6 +119,7 @@ class ConsistencyReport:
     contact_outlier_share: float = 0.0
     dynamics_ms: float = float("nan")
     max_violation: float = 0.0
+    seam_jump_v_m: float = float("nan")  # the windowed smoother's largest vertical step at a seam (m)
     # per stance run: (foot index into ``feet``, t_start, t_end, mean square per dof, cost)
     feet: list[str] = field(default_factory=list)
     stance_table: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
@@ -156,6 +164,9 @@ def check(est, pre, antenna_sensor: str | None, l_S: np.ndarray, sigma_zv_mps: f
     (``est.stats.extra["dynamics_ms"]``, when the solver put it there, for the dynamics)."""
     rep = ConsistencyReport(passed=True, checked=bool(cfg.enabled), max_violation=float(est.stats.max_violation))
     rep.dynamics_ms = float(est.stats.extra.get("dynamics_ms", float("nan")))
+    jumps = est.stats.extra.get("seam_jump_v_m")
+    if jumps:
+        rep.seam_jump_v_m = float(max(jumps))
     t = np.asarray(est.t_s, float)
     g = pre.gnss
     k = np.zeros(0, dtype=np.int64)
@@ -242,5 +253,8 @@ def check(est, pre, antenna_sensor: str | None, l_S: np.ndarray, sigma_zv_mps: f
             reasons.append(f"{100 * rep.rejected_share:.0f} % of the GNSS epochs rejected (limit {100 * cfg.rejected_share_max:g} %)")
         if rep.max_violation > cfg.max_violation:
             reasons.append(f"constraint violation {rep.max_violation:.1e} (limit {cfg.max_violation:g})")
+        if np.isfinite(rep.seam_jump_v_m) and rep.seam_jump_v_m > cfg.seam_jump_max_m:
+            reasons.append(f"the windows' heights step by {rep.seam_jump_v_m:.2f} m at a seam (limit "
+                           f"{cfg.seam_jump_max_m:g} m; smoother_windows.above_s = 0 for the full solve)")
         rep.passed = not reasons
     return rep

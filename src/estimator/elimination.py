@@ -197,10 +197,14 @@ def _structure(problem, steps: tuple, first_window: bool, reverse: bool) -> dict
             raise InputError(f"the {st.name!r} term cannot be carried by a marginal prior; "
                              "set smoother_windows.above_s = 0 for the full solve")
         vi = st.var_idx
-        if np.any(vi >= ba1):
+        if st.name == "stance_height" and np.any(vi >= ba1):
+            # a window's pairs across its seams (``ProblemSpec.arrival_heights``): the seam
+            # prior's carried heights take them (``windowed.marginalize_span``), not an instant
+            vi = np.where((vi >= ba1).any(axis=1, keepdims=True), -1, vi)
+        elif np.any(vi >= ba1):
             raise InputError(f"constant unknowns ({st.name!r}) cannot be carried by a marginal prior; "
                              "set smoother_windows.above_s = 0 for the full solve")
-        inst = np.where(vi < ba0, vi // S, -1)
+        inst = np.where((vi >= 0) & (vi < ba0), vi // S, -1)
         has = (inst >= 0).any(axis=1)
         lo = np.where(inst >= 0, inst, np.iinfo(np.int64).max).min(axis=1)
         hi = inst.max(axis=1)
@@ -208,7 +212,7 @@ def _structure(problem, steps: tuple, first_window: bool, reverse: bool) -> dict
             stp = np.where(has, hi, -1)
         else:
             stp = np.where(has, lo, 0 if first_window else -1)
-        inside = (stp >= 0) & wanted[np.clip(stp, 0, n)]
+        inside = (stp >= 0) & wanted[np.clip(stp, 0, n)] & (vi >= 0).all(axis=1)
         ok = inside & (~has | (hi - lo <= 1))
         dropped += int(np.sum(inside & has & (hi - lo > 1)))
         rows = np.flatnonzero(ok)

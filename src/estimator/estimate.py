@@ -348,7 +348,7 @@ def _exact_pass_budget(min_iter: int, first_pass_iterations: int) -> int:
 
 
 def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None, codegen=None,
-                 arrival=None, departure=None, warm_start=None, keep=None, resume=None) -> Estimate:
+                 arrival=None, departure=None, warm_start=None, keep=None, resume=None, seam_heights=None) -> Estimate:
     """The smoother: one solve over the whole recording, then (each only when needed) a pass
     with the robust loss on the zero-velocity updates and a pass without the GNSS outliers.
 
@@ -364,7 +364,9 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     One window of the windowed smoother (``estimator.windowed``) passes ``arrival`` (the
     marginal prior ``(z_bar, g, H)`` on its first instant and the biases, in place of the
     initialisation priors), ``departure`` (the same on its last instant, from the instants
-    after it), ``warm_start(layout, x0) -> x0`` (the previous window's solution
+    after it), ``seam_heights`` (``{"arrival": ((foot sensor, instant), ...), "departure": ...}``:
+    the stance-height pairs across its seams, whose far ends' heights the two priors carry
+    after the biases: ``spec.ProblemSpec.arrival_heights``), ``warm_start(layout, x0) -> x0`` (the previous window's solution
     over the overlap) and ``keep`` (a dict that receives the problem, solution and parameters,
     and under ``"resume"`` what a later solve of the same window resumes from).
 
@@ -378,7 +380,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     t_start = time.perf_counter() if t_start is None else t_start
     args = (session, pre, cfg, dims, set_name, sensor_segments, chain)
     kw = dict(progress=progress, t_start=t_start, codegen=codegen, arrival=arrival, departure=departure,
-              warm_start=warm_start, keep=keep, resume=resume)
+              warm_start=warm_start, keep=keep, resume=resume, seam_heights=seam_heights)
     n_log = len(pre.log)
     try:
         return _run_smoother(*args, **kw)
@@ -402,7 +404,7 @@ def run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
 
 def _run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=False, t_start=None,
                   codegen=None, arrival=None, departure=None, warm_start=None, keep=None, resume=None,
-                  abandoned: _ExactPassFailed | None = None) -> Estimate:
+                  abandoned: _ExactPassFailed | None = None, seam_heights=None) -> Estimate:
     """``run_smoother``'s one attempt; ``abandoned``: an earlier attempt's failed exact pass,
     whose passes are counted in this one's statistics."""
     from gnssmocap.estimator.initial_guess import initial_guess
@@ -416,7 +418,9 @@ def _run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, pro
     feet = tuple(s for s, seg in sensor_segments.items() if seg.startswith("foot"))
     spec = make_spec(sensor_segments, chain, len(pre.t_s), cfg, has_gnss, antenna_segment,
                      height_pairs=stance_height_pairs(pre, feet), arrival_prior=arrival is not None,
-                     departure_prior=departure is not None)
+                     departure_prior=departure is not None,
+                     arrival_heights=(seam_heights or {}).get("arrival", ()) if arrival is not None else (),
+                     departure_heights=(seam_heights or {}).get("departure", ()) if departure is not None else ())
     # graduated robust GNSS (``robust.gnss_graduated``): least squares first, the loss from its solution
     gnss_loss_final = spec.gnss_loss
     gnss_graduated = cfg.robust.gnss_graduated and spec.gnss_loss != "none" and spec.terms.gnss_position and has_gnss

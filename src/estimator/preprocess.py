@@ -237,6 +237,9 @@ class Preprocessed:
     stance_samples: dict[str, StanceSampleMeans] = field(default_factory=dict)
     mounts_source: str = "given"
     config: PreprocessConfig | None = None
+    #: {foot sensor: instants} the stance-height pairs' stances when given (a window of the
+    #: windowed smoother: the whole recording's, ``spec.stance_height_pairs``); None: from ``stance``
+    stance_reps: dict | None = None
 
     @property
     def K(self) -> int:

@@ -72,6 +72,9 @@ class Problem:
         extras = ((("body", len(spec.calib_lengths)),) if spec.calib_lengths else ()) + tuple(
             (f"mount.{s}", 3) for s in spec.calib_mounts
         ) + tuple((f"mount_r.{s}", 3) for s in spec.calib_mounts)
+        # a window's stance heights across its seams (``ProblemSpec.arrival_heights``)
+        extras += ((("arrival_height", len(spec.arrival_heights)),) if spec.arrival_heights else ()) + (
+            (("departure_height", len(spec.departure_heights)),) if spec.departure_heights else ())
         self.layout = Layout(spec.sensors, spec.n_inst, instant_extras=spec.instant_extras, constant_extras=extras)
         self.params = ParamLayout()
         self.stages: list[Stage] = []
@@ -99,6 +102,19 @@ class Problem:
         variant = "+irls" if irls else "+clipped" if clipped else ""
         self._add(name, name, "robust", f, z, f.size1_in(1), loss=loss + variant)
 
+    def _seam_height_rows(self) -> list[np.ndarray]:
+        """The stance-height pairs across a window's seams (``ProblemSpec.arrival_heights``):
+        rows (h0, h1) of the pair stage, the seam's end a constant unknown of the window."""
+        sp, L = self.spec, self.layout
+        rows = []
+        if sp.arrival_heights:  # h0 the stance before the window's first instant
+            h = L.idx_extra("arrival_height")
+            rows.append(np.array([[h[i], L.idx(s, "p", b)[2]] for i, (s, b) in enumerate(sp.arrival_heights)]))
+        if sp.departure_heights:  # h1 the stance after its last
+            h = L.idx_extra("departure_height")
+            rows.append(np.array([[L.idx(s, "p", a)[2], h[i]] for i, (s, a) in enumerate(sp.departure_heights)]))
+        return rows
+
     def _build_stages(self) -> None:
         sp, L, t = self.spec, self.layout, self.spec.terms
         n = sp.n_inst
@@ -123,12 +139,15 @@ class Problem:
             self._add("gyro_bias_prior", "gyro_bias", "cost", f, np.vstack([L.idx(s, "bw", 0) for s in S]), 4)
         if sp.arrival_prior:
             ns = len(S)
-            z = np.concatenate([L.step_idx(0), np.concatenate([L.idx(s_, "ba") for s_ in S])])[None, :]
-            f = _arrival_fun(ns, L.extra_step)
+            # with the stance heights across the seam after the biases (``ProblemSpec.arrival_heights``)
+            tail = L.idx_extra("arrival_height") if sp.arrival_heights else np.zeros(0, dtype=np.int64)
+            z = np.concatenate([L.step_idx(0), np.concatenate([L.idx(s_, "ba") for s_ in S]), tail])[None, :]
+            f = _arrival_fun(ns, L.extra_step, len(tail))
             self._add("arrival", "arrival", "quadratic", f, z, f.size1_in(1))
         if sp.departure_prior:  # the same form on the last instant (estimator.windowed)
-            z = np.concatenate([L.step_idx(n - 1), np.concatenate([L.idx(s_, "ba") for s_ in S])])[None, :]
-            f = _arrival_fun(len(S), L.extra_step)
+            tail = L.idx_extra("departure_height") if sp.departure_heights else np.zeros(0, dtype=np.int64)
+            z = np.concatenate([L.step_idx(n - 1), np.concatenate([L.idx(s_, "ba") for s_ in S]), tail])[None, :]
+            f = _arrival_fun(len(S), L.extra_step, len(tail))
             self._add("departure", "departure", "quadratic", f, z, f.size1_in(1))
         if t.acc_bias_prior and not sp.arrival_prior:
             f = _wrap_model("acc_bias_prior", "acc_bias_prior", ("ba",), ("ba_prior", "sig",))
@@ -204,9 +223,10 @@ class Problem:
                 f = _wrap_model("stance_height_node", "stance_height", ("h1",), ("h0", "sig"), flag=True)
                 z = np.vstack([L.idx(s, "p")[:, 2:3] for s in sp.feet])
                 self._add_robust("stance_height", f, z, loss)
-            elif sp.height_pairs:
+            elif sp.height_pairs or sp.arrival_heights or sp.departure_heights:
                 f = _wrap_model("stance_height", "stance_height", ("h0", "h1"), ("sig",), flag=True)
-                z = np.array([[L.idx(s, "p", a)[2], L.idx(s, "p", b)[2]] for s, b, a in sp.height_pairs])
+                z = np.array([[L.idx(s, "p", a)[2], L.idx(s, "p", b)[2]] for s, b, a in sp.height_pairs]).reshape(-1, 2)
+                z = np.vstack([z] + self._seam_height_rows())
                 # the clipped Hessian (assembly): the redescending loss's negative curvature
                 # beyond its inflection (a ramp's stances) otherwise costs IPOPT inertia
                 # corrections far from the minimum, the IRLS weight alone a linear tail; same
@@ -495,7 +515,8 @@ class Problem:
                                                  np.full(n, cfg.robust.scale)]))
                 P.set("stance_height", np.vstack(rows))
             else:
-                P.set("stance_height", np.tile(np.r_[sig.stance_height_m, 1.0, cfg.robust.scale], (len(sp.height_pairs), 1)))
+                n_rows = len(sp.height_pairs) + len(sp.arrival_heights) + len(sp.departure_heights)
+                P.set("stance_height", np.tile(np.r_[sig.stance_height_m, 1.0, cfg.robust.scale], (n_rows, 1)))
         if "gnss_position" in P.names() or "gnss_velocity" in P.names():
             self._fill_gnss(pre, cfg, ks, sig, gnss_rejected)
         if "gnss_error_markov" in P.names() or "gnss_error_prior" in P.names():

@@ -49,6 +49,13 @@ class ProblemSpec:
     #: previous stance) — the smoother's form; None: the node form (every instant of a foot,
     #: against a given height: the filter's windows, ``Problem.parameters(height_anchor=...)``)
     height_pairs: tuple[tuple[str, int, int], ...] | None = None
+    #: the windowed smoother's stance-height pairs across a seam (``estimator.windowed``):
+    #: (foot sensor, instant) of a pair whose other end is before the window's first instant
+    #: (``arrival_heights``, the pair's later stance) or after its last (``departure_heights``,
+    #: its earlier stance); that end's height is a constant unknown of the window
+    #: (``arrival_height`` / ``departure_height``, one entry per pair), carried by the seam prior
+    arrival_heights: tuple[tuple[str, int], ...] = ()
+    departure_heights: tuple[tuple[str, int], ...] = ()
     calib_lengths: tuple[str, ...] = ()  # body calibration: the lengths of the ``body`` unknown
     calib_mounts: tuple[str, ...] = ()  # body calibration: sensors with a ``mount.<sensor>`` unknown
 
@@ -96,6 +103,8 @@ class ProblemSpec:
             d["calib_mounts"] = self.calib_mounts
         if self.departure_prior:  # absent otherwise: earlier keys unchanged
             d["departure"] = True
+        if self.arrival_heights or self.departure_heights:  # absent otherwise: earlier keys unchanged
+            d["seam_heights"] = [self.arrival_heights, self.departure_heights]
         if self.gnss_error != "white":  # the white model's key (and codegen cache) as before
             d["gnss_error"] = self.gnss_error
         if self.stance_height_hessian != "clipped":  # the clipped form's key as before
@@ -114,11 +123,15 @@ def make_spec(
     robust_irls: bool = False,
     height_pairs: tuple[tuple[str, int, int], ...] | None = None,
     departure_prior: bool = False,
+    arrival_heights: tuple[tuple[str, int], ...] = (),
+    departure_heights: tuple[tuple[str, int], ...] = (),
 ) -> ProblemSpec:
     """Structure from the sensor set (``{sensor: segment}``) and the configuration.
 
     ``height_pairs``: the stance-height prior's pairs (``stance_height_pairs``) for a problem
-    over the whole recording; None gives its node form (see ``ProblemSpec.height_pairs``)."""
+    over the whole recording; None gives its node form (see ``ProblemSpec.height_pairs``).
+    ``arrival_heights`` / ``departure_heights``: a window's pairs across its seams
+    (``ProblemSpec.arrival_heights``)."""
     names = tuple(sensors)
     seg_to_sensor = {seg: s for s, seg in sensors.items()}
     terms = cfg.terms
@@ -185,6 +198,8 @@ def make_spec(
                  else cfg.solver_options.hessian),
         arrival_prior=arrival_prior,
         departure_prior=departure_prior,
+        arrival_heights=tuple((str(a), int(b)) for a, b in arrival_heights),
+        departure_heights=tuple((str(a), int(b)) for a, b in departure_heights),
         gnss_loss=cfg.robust.loss,
         # the smoother starts least squares and adds the robust loss in a second pass where needed
         # (estimate.run_smoother); "always" has it from the first iteration
@@ -207,15 +222,22 @@ def stance_representatives(stance: np.ndarray, omega_S: np.ndarray) -> np.ndarra
 
 def stance_height_pairs(pre, feet, k0: int = 0, n_inst: int | None = None) -> tuple[tuple[str, int, int], ...]:
     """(foot sensor, instant, the previous stance's instant) for consecutive stances of each
-    foot within instants k0 .. k0+n_inst-1, as window-local instants."""
+    foot within instants k0 .. k0+n_inst-1, as window-local instants. A preprocessing with
+    ``stance_reps`` (a window of the windowed smoother: the whole recording's representatives,
+    so that its pairs are the full solve's) takes those."""
     out = []
     n = len(pre.t_s) - k0 if n_inst is None else n_inst
+    given = getattr(pre, "stance_reps", None)
     for s in feet:
         st = pre.stance.get(s)
         if st is None:
             continue
         inc = pre.increments[s]
-        reps = stance_representatives(st[k0 : k0 + n], inc.omega_S[k0 : k0 + n] - inc.bw_lin)
+        if given is not None and s in given:
+            r = np.asarray(given[s], dtype=np.int64)
+            reps = r[(r >= k0) & (r < k0 + n)] - k0
+        else:
+            reps = stance_representatives(st[k0 : k0 + n], inc.omega_S[k0 : k0 + n] - inc.bw_lin)
         out.extend((s, int(b), int(a)) for a, b in zip(reps[:-1], reps[1:]))
     return tuple(out)
 

@@ -225,19 +225,20 @@ def tangent_dim(n_sensors: int) -> int:
 
 
 @_cached
-def _arrival_fun(n_sensors: int, n_extra: int = 0) -> ca.Function:
+def _arrival_fun(n_sensors: int, n_extra: int = 0, n_tail: int = 0) -> ca.Function:
     """The filter's arrival cost (docs/filter.md) as a quadratic form: ``f = 1/2 (z - z_bar)^T H (z - z_bar)``.
 
     z = [state of the window's first instant (per sensor p, v, q, bw, then its ``n_extra``
-    per-instant extra states, e.g. the GNSS error), then every ba]. The
+    per-instant extra states, e.g. the GNSS error), then every ba, then ``n_tail`` constant
+    unknowns (the windowed smoother's stance heights across the seam, m)]. The
     marginal information Lambda lives on the error vector e = P (z - z_bar) (per sensor
     dp, dv, dtheta = qerr(q_bar, q) = 2 vec(q_bar^* ⊗ q) — linear in q —, dbw; the extras
-    as they are; then dba), so
+    and the tail as they are; then dba), so
     H = P^T Lambda P is constant during a solve (``gnssmocap.estimator.filter``).
     theta = [z_bar, g (the linear term), H (column-major, n_a x n_a)]; the cost is
     ``1/2 d^T H d + g^T d`` with d = z - z_bar.
     """
-    n_a = 16 * n_sensors + n_extra
+    n_a = 16 * n_sensors + n_extra + n_tail
     z = ca.SX.sym("z", n_a)
     th = ca.SX.sym("th", 2 * n_a + n_a * n_a)
     d = z - th[:n_a]

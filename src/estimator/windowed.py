@@ -22,13 +22,25 @@ A later sweep's solve of a window resumes from that window's previous solve
 (``smoother_windows.resume``): its solution as the start, its passes' decisions (robust losses,
 stance-height Hessian, rejected GNSS epochs) kept, so it is one pass (``run_smoother(resume=)``).
 
-What a seam loses (stated, not hidden): factors that reach over more than one step (the
-stance-height prior's stance-to-stance pairs) cannot be carried by a prior on one instant; a
-pair with one end before a seam and the other after it is in the window that holds both, then
-dropped. With them goes the feet's level: on a 240 s walk the windows differ from the full
-solve by ~0.5 m vertically (a level per window) and ~1 cm horizontally (docs/solver.md,
-"Hour-long sessions"). Constant unknowns other than the biases (body calibration) are refused: their
-factors touch every instant and the seam prior does not carry them.
+The seam's stance heights (``smoother_windows.seam_heights = "carried"``): the stance-height
+prior's pairs (a foot's sensor height at one stance against its previous stance's) reach over
+more than one step, so a prior on one instant cannot hold them; they are what keeps the feet's
+(and so the body's) height level from stance to stance over the recording, and without them
+each window takes its level from its own GNSS heights (sigma 3 m, time-correlated): on a
+240 s walk the windows were ~0.5 m off the full solve vertically, a level per window
+(docs/solver.md, "Hour-long sessions"). So the pairs of every window are the whole
+recording's (``_stance_reps``: the full solve's stances), and the elimination chain carries,
+per foot, the height of the last stance it has passed as a further variable of the prior (a
+"slot", after the biases): a stance whose pair reaches beyond the next instant opens one (the
+foot sensor's height kept out of that instant's elimination, ``_keep_functionals``), the pair
+is added where its other stance is eliminated, and the slot with it. The slots open at the
+seam are the pairs across it: the receiving window has their far heights as constant unknowns
+(``arrival_height`` / ``departure_height``, ``spec.ProblemSpec.arrival_heights``), the
+prior's tail, and the pairs as its own factors. The seam jumps (``seam_jumps``: the largest
+sensor position step between two windows' solutions at an output seam) are in the statistics
+and checked (``consistency``). ``"dropped"`` is the form before (those pairs left out).
+Constant unknowns other than the biases and those heights (body calibration) are refused:
+their factors touch every instant and the seam prior does not carry them.
 """
 
 from __future__ import annotations
@@ -43,7 +55,10 @@ import numpy as np
 from gnssmocap.errors import InputError
 from gnssmocap.estimator import interrupt
 from gnssmocap.estimator.estimate import Estimate, make_estimate, run_smoother
-from gnssmocap.estimator.elimination import StepLinearization
+import scipy.linalg
+
+from gnssmocap.estimator.assembly import irls_weight
+from gnssmocap.estimator.elimination import StepLinearization, error_map, marginal_information, null_space, psd_pinv
 from gnssmocap.estimator.solve import SolveStats
 
 
@@ -108,7 +123,177 @@ def slice_preprocessed(pre, a: int, b: int, q0: dict | None = None):
     return out
 
 
-def marginalize_span(problem, x: np.ndarray, p: np.ndarray, n_elim: int, first_window: bool, reverse: bool = False):
+def _pair_factors(problem, x: np.ndarray, p: np.ndarray):
+    """The stance-height pairs of a window's problem linearised at ``x``: ``(vi, r, J)`` with
+    vi (m, 2) the x indices of each pair's (earlier, later) height, r (m,) the whitened
+    residual and J (m, 2) its derivatives, both times the square root of the robust loss's
+    IRLS weight (the Gauss-Newton form of every marginalisation, ``StepLinearization``)."""
+    st = next((s for s in problem.nlp.stages if s.name == "stance_height"), None)
+    if st is None or st.var_idx.shape[1] != 2:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0), np.zeros((0, 2))
+    rows = np.arange(st.var_idx.shape[0])
+    (_, vi, val, jac), = problem.nlp.linearize(x, p, {"stance_height": rows})
+    if st.kind == "robust":
+        sw = np.sqrt(irls_weight(st, val, p[st.par_idx[rows, -1]]))
+        val, jac = val * sw[:, None], jac * sw[:, None, None]
+    return vi, val[:, 0], jac[:, 0, :]
+
+
+def _keep_functionals(Lam, g, A0, n0, E):
+    """Marginalise the first ``n0`` variables of ``1/2 d^T Lam d + g^T d`` subject to
+    ``A0 d_0 = 0`` except the linear functionals ``k = E^T d_0`` (E: n0 x m), which are kept:
+    d_0 = N zeta over the constraints' null space N, zeta = U (U^T U)^-1 k + N_2 eta with
+    U = N^T E and N_2 the null space of U^T, then eta eliminated (Schur complement).
+    Returns the information and gradient over (the remaining variables, k)."""
+    N = null_space(A0, n0)
+    n = Lam.shape[0]
+    if E.shape[1] == 0:
+        M = np.zeros((n, N.shape[1] + n - n0))
+        M[:n0, : N.shape[1]] = N
+        M[n0:, N.shape[1]:] = np.eye(n - n0)
+        return marginal_information(M.T @ Lam @ M, np.zeros((0, N.shape[1])), N.shape[1], g=M.T @ g)
+    U = N.T @ E
+    Bk = N @ U @ np.linalg.inv(U.T @ U)
+    N2 = null_space(U.T, U.shape[0])
+    Be = N @ N2
+    ne, nk, nr = Be.shape[1], E.shape[1], n - n0
+    M = np.zeros((n, ne + nr + nk))
+    M[:n0, :ne] = Be
+    M[n0:, ne : ne + nr] = np.eye(nr)
+    M[:n0, ne + nr :] = Bk
+    return marginal_information(M.T @ Lam @ M, np.zeros((0, ne)), ne, g=M.T @ g)
+
+
+def marginalize_span(problem, x: np.ndarray, p: np.ndarray, n_elim: int, first_window: bool, reverse: bool = False,
+                     heights=None):
+    """``_marginalize_plain``, or with ``heights`` the stance-height pairs carried across the
+    seam (``_marginalize_carrying``): ``heights = (k0, reps, (a, b))``, the window's first
+    instant in the recording, the whole recording's stance instants per foot
+    (``spec.stance_height_pairs``) and the receiving window's instants. Returns
+    ``(prior, dropped, seam)``: ``seam`` the receiving window's pairs across this seam
+    (``ProblemSpec.arrival_heights`` forward, ``departure_heights`` backward), their carried
+    heights the prior's tail, in that order."""
+    if heights is None:
+        prior, dropped = _marginalize_plain(problem, x, p, n_elim, first_window, reverse)
+        return prior, dropped, ()
+    return _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, *heights)
+
+
+def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps, receiver):
+    """The seam prior with the stance heights carried (module docstring, "The seam"): the chain
+    of ``_marginalize_plain``, plus per foot the height of its last stance passed (a "slot",
+    one scalar of the prior after the biases): a pair from that stance to a later one is added
+    at the later one, where the slot is eliminated with the instant; a stance whose pair reaches
+    further than the next instant opens a slot, the foot's sensor height kept out of the
+    instant's elimination (``_keep_functionals``). The slots open at the seam are the pairs
+    across it: the receiving window's ``arrival_heights`` (``departure_heights`` backward)."""
+    L = problem.layout
+    n = L.n_inst
+    S = L.per_step
+    order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
+    lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
+    vi, r, J = _pair_factors(problem, x, p)
+    ba0 = L.ba_off
+    n_ba = len(lin.idx_ba)
+    inst = np.where(vi < ba0, vi // S, -1)  # -1: a carried height (a constant unknown)
+    sensor_of = {int(L.idx(sn, "p", 0)[2] % S): m for m, sn in enumerate(L.sensors)}
+    foot_of = {m: sn for m, sn in enumerate(L.sensors)}
+    # the slots: (foot sensor, stance instant in the recording, its x index in this window)
+    slots: list[tuple[str, int, int]] = []
+    prior = lin.own_prior()
+    if prior is not None:
+        own = lin.start.var_idx[0]
+        tail = own[S + n_ba :]
+        heights_spec = problem.spec.departure_heights if reverse else problem.spec.arrival_heights
+        for (foot, k), v in zip(heights_spec, tail):
+            rk = np.asarray(reps[foot])
+            kg = k + k0
+            far = rk[rk > kg][:1] if reverse else rk[rk < kg][-1:]
+            slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
+    n0 = lin.n0
+    near, far = (1, 0) if not reverse else (0, 1)  # the pair's end at the eliminated instant, its other end
+    for j in order_j:
+        i = j - 1 if reverse else j + 1
+        Lam, grad, A = lin.information(j, None)
+        nt = Lam.shape[0]
+        K = len(slots)
+        Le = np.zeros((nt + K, nt + K))
+        Le[:nt, :nt] = Lam
+        ge = np.r_[grad, np.zeros(K)]
+        if prior is not None:
+            zb, gp, Hp = prior
+            T = lin._tangent(j, i)
+            zi = np.r_[0:S, 2 * S : lin.n_cols]
+            ti = np.r_[0:n0, 2 * n0 : nt]
+            Tz = np.zeros((len(zi) + K, len(ti) + K))
+            Tz[: len(zi), : len(ti)] = T[np.ix_(zi, ti)]
+            Tz[len(zi) :, len(ti) :] = np.eye(K)
+            xz = np.concatenate([x[L.step_idx(j)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
+            te = np.r_[ti, nt + np.arange(K)]
+            Le[np.ix_(te, te)] += Tz.T @ Hp @ Tz
+            ge[te] += Tz.T @ (Hp @ (xz - zb) + gp)
+        slot_col = {v: nt + c for c, (_, _, v) in enumerate(slots)}
+        closing = []
+        # pairs ending here whose other end is a slot: their factor, and the slot eliminated
+        for row in np.flatnonzero((inst[:, near] == j) & np.isin(vi[:, far], list(slot_col))):
+            c_here = 12 * sensor_of[int(vi[row, near] % S)] + 2  # the sensor's dp_z among instant j's
+            cols = np.array([slot_col[int(vi[row, far])], c_here]) if not reverse else np.array([c_here, slot_col[int(vi[row, far])]])
+            Jr = J[row]
+            Le[np.ix_(cols, cols)] += np.outer(Jr, Jr)
+            ge[cols] += Jr * r[row]
+            closing.append(slot_col[int(vi[row, far])] - nt)
+        # pairs starting here that reach further than the neighbour: a new slot
+        opening = []
+        for row in np.flatnonzero((inst[:, far] == j) & ((inst[:, near] < 0) | (np.abs(inst[:, near] - j) > 1))):
+            m = sensor_of[int(vi[row, far] % S)]
+            if all(v != int(vi[row, far]) for _, _, v in opening):
+                opening.append((foot_of[m], j + k0, int(vi[row, far]), 12 * m + 2))
+        keep_old = [c for c in range(K) if c not in closing]
+        el = np.r_[0:n0, nt + np.array(closing, dtype=np.int64)]
+        rest = np.r_[n0:nt, nt + np.array(keep_old, dtype=np.int64)]
+        perm = np.r_[el, rest]
+        A0 = np.hstack([A[:, :n0], np.zeros((A.shape[0], len(closing)))])
+        E = np.zeros((len(el), len(opening)))
+        for c, o in enumerate(opening):
+            E[o[3], c] = 1.0
+        Lm, gm = _keep_functionals(Le[np.ix_(perm, perm)], ge[perm], A0, len(el), E)
+        slots = [slots[c] for c in keep_old] + [(f, k, v) for f, k, v, _ in opening]
+        z_bar = np.concatenate([x[L.step_idx(i)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
+        Pm = scipy.linalg.block_diag(error_map(z_bar[: S + n_ba], lin.ns, L.extra_step), np.eye(len(slots)))
+        prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
+    # the slots open at the seam: the receiving window's pairs across it, or (a pair that does
+    # not reach into that window, a foot without a further stance) marginalised out
+    a_r, b_r = receiver
+    seam, keep, dropped = [], [], 0
+    for c, (foot, k, _) in enumerate(slots):
+        rk = np.asarray(reps[foot])
+        other = rk[rk < k][-1:] if reverse else rk[rk > k][:1]
+        if len(other) and a_r <= other[0] < b_r:
+            seam.append((foot, int(other[0]) - a_r))
+            keep.append(c)
+        elif len(other):
+            dropped += 1
+    if len(keep) < len(slots):
+        prior = _marginal_tail(prior, S + n_ba, keep)
+    return prior, dropped, tuple(seam)
+
+
+def _marginal_tail(prior, head: int, keep: list[int]):
+    """``prior`` (x-space ``(z_bar, g, H)``) with the tail entries (after the first ``head``)
+    not in ``keep`` marginalised out: the tail is linear (heights), so the Schur complement in
+    x-space is the marginal."""
+    zb, g, H = prior
+    n_tail = len(zb) - head
+    kk = np.r_[0:head, head + np.asarray(keep, dtype=np.int64)]
+    dd = head + np.array([c for c in range(n_tail) if c not in keep], dtype=np.int64)
+    Hdd = H[np.ix_(dd, dd)]
+    Hkd = H[np.ix_(kk, dd)]
+    Hi = psd_pinv(0.5 * (Hdd + Hdd.T))
+    Hm = H[np.ix_(kk, kk)] - Hkd @ Hi @ Hkd.T
+    return zb[kk], g[kk] - Hkd @ Hi @ g[dd], 0.5 * (Hm + Hm.T)
+
+
+def _marginalize_plain(problem, x: np.ndarray, p: np.ndarray, n_elim: int, first_window: bool, reverse: bool = False):
     """Prior ``(z_bar, g, H)`` (x-space, the filter's arrival form) of a window solved at
     ``x``, after eliminating its first ``n_elim`` instants (a prior on x_{n_elim}), or with
     ``reverse`` its last ``n_elim`` (a prior on x_{n - n_elim - 1}, from the instants after it),
@@ -161,6 +346,13 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     state = {"est": None}
 
     resumes: list = [None] * nw  # what a later solve of each window resumes from (``run_smoother(resume=)``)
+    # the stance-height pairs of the whole recording (``stance_height_pairs``: the full solve's),
+    # so that every window has the full solve's pairs, and those across a seam are carried
+    # through its priors (``smoother_windows.seam_heights``)
+    carry = wc.seam_heights == "carried"
+    reps = _stance_reps(pre, sensor_segments)
+    arrival_heights: list = [()] * nw  # each window's pairs across its first instant
+    departure_heights: list = [()] * nw  # ... and across its last
 
     def solve(w, arrival, departure, warm, label):
         s, e = bounds[w]
@@ -172,11 +364,16 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             q0 = {sn: qp[sn]["q"][s - bounds[w - 1][0]] / np.linalg.norm(qp[sn]["q"][s - bounds[w - 1][0]])
                   for sn in sensors}
         pre_w = slice_preprocessed(pre, s, e, q0)
+        if carry:
+            pre_w.stance_reps = {f: r[(r >= s) & (r < e)] - s for f, r in reps.items()}
+        seam = {"arrival": arrival_heights[w] if arrival is not None else (),
+                "departure": departure_heights[w] if departure is not None else ()}
         keep: dict = {}
         try:
             est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
-                                 t_start=t0, codegen=codegen, arrival=arrival, departure=departure, warm_start=warm,
-                                 keep=keep, resume=resume_from(w))
+                                 t_start=t0, codegen=codegen, arrival=arrival, departure=departure,
+                                 warm_start=_with_seam_heights(warm, arrival, departure, seam), keep=keep,
+                                 resume=resume_from(w), seam_heights=seam)
         except interrupt.Interrupted as stop:
             pieces = _pieces(bounds, sols, K1, upto=w)
             raise interrupt.Interrupted(stop.signum, _stitch_partial(pieces, stop, s, pre, cfg, dims, set_name,
@@ -237,7 +434,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             order = order[1:]  # window 0 was just solved by the backward sweep
         label = ("forward" if fwd else "backward") + (f" {sweep + 1}" if sweeps > 2 else "") if sweeps > 1 else ""
         for w in order:
-            warm = warm_forward(w) if sols[w] is None else (lambda layout, x0, x_w=sols[w][1]: x_w.copy())
+            warm = warm_forward(w) if sols[w] is None else (
+                lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0))
             cached = _cached_keys()
             est_w, keep = solve(w, arrivals[w], departures[w], warm, label)
             sols[w] = (keep["problem"].layout, keep["x"])
@@ -248,21 +446,64 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 forward_bad.append(w)
             _forget(cached)
             if w + 1 < nw and (fwd or w == 0):
-                arrivals[w + 1], dropped = marginalize_span(keep["problem"], keep["x"], keep["p"],
-                                                            bounds[w + 1][0] - bounds[w][0], first_window=w == 0)
+                arrivals[w + 1], dropped, arrival_heights[w + 1] = marginalize_span(
+                    keep["problem"], keep["x"], keep["p"], bounds[w + 1][0] - bounds[w][0], first_window=w == 0,
+                    heights=(bounds[w][0], reps, bounds[w + 1]) if carry else None)
                 dropped_total += dropped if sweep == 0 else 0
             # a backward sweep hands its next window the prior at once; the forward sweep's last
             # window starts the next backward sweep
             if w > 0 and (not fwd or (w == nw - 1 and sweep + 1 < sweeps)):
-                departures[w - 1], dropped = marginalize_span(keep["problem"], keep["x"], keep["p"],
-                                                              bounds[w][1] - bounds[w - 1][1], first_window=False,
-                                                              reverse=True)
+                departures[w - 1], dropped, departure_heights[w - 1] = marginalize_span(
+                    keep["problem"], keep["x"], keep["p"], bounds[w][1] - bounds[w - 1][1], first_window=False,
+                    reverse=True, heights=(bounds[w][0], reps, bounds[w - 1]) if carry else None)
     bad = [(w, st.status) for w, st in enumerate(final_stats) if not st.converged]
     pieces = _pieces(bounds, sols, K1)
     # an epoch rejected by the window that outputs it
     rej = [r[(r >= a) & (r < b)] for r, (a, b, *_rest) in zip(rejected.values(), pieces)]
     return _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, final_stats, bad, rej, dropped_total,
                    bounds, t_start, session, state["est"], sweeps, forward_bad, every)
+
+
+def _stance_reps(pre, sensor_segments) -> dict[str, np.ndarray]:
+    """{foot sensor: instants}: the stances of the whole recording's stance-height pairs
+    (``spec.stance_representatives``, as ``spec.stance_height_pairs`` takes them)."""
+    from gnssmocap.estimator.spec import stance_representatives
+
+    out = {}
+    for sn, seg in sensor_segments.items():
+        if seg.startswith("foot") and pre.stance.get(sn) is not None:
+            inc = pre.increments[sn]
+            out[sn] = stance_representatives(pre.stance[sn], inc.omega_S - inc.bw_lin)
+    return out
+
+
+def _same_states(lay_p, x_p, layout, x0) -> np.ndarray:
+    """A window's previous solution ``x_p`` (layout ``lay_p``) as a start in ``layout`` (the
+    same instants; its carried seam heights may differ: those come from the priors,
+    ``_with_seam_heights``)."""
+    if lay_p.n_x == layout.n_x and lay_p.constant_extras == layout.constant_extras:
+        return x_p.copy()
+    st_p, st0 = lay_p.unpack(x_p), layout.unpack(x0)
+    for sn in layout.sensors:
+        st0[sn] = st_p[sn]
+    for name, v in st_p.get("extras", {}).items():
+        if name in st0.get("extras", {}) and np.shape(st0["extras"][name]) == np.shape(v):
+            st0["extras"][name] = v
+    return layout.pack(st0)
+
+
+def _with_seam_heights(warm, arrival, departure, seam):
+    """``warm`` followed by the carried seam heights set to their priors' points (the
+    neighbour window's stance heights: the tail of ``z_bar``)."""
+    def start(layout, x0):
+        x = warm(layout, x0) if warm is not None else x0
+        for name, prior, hs in (("arrival_height", arrival, seam["arrival"]),
+                                ("departure_height", departure, seam["departure"])):
+            if hs and layout.has_extra(name):
+                x = np.array(x, float)
+                x[layout.idx_extra(name)] = prior[0][-len(hs):]
+        return x
+    return start
 
 
 def _cached_keys() -> set:
@@ -336,16 +577,37 @@ def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_
         pre.log.append(f"smoother: {len(forward_bad)} window(s) did not converge in the first sweep "
                        f"(first: window {forward_bad[0] + 1}); later sweeps solved them again")
     stats.extra["sweeps"] = sweeps
-    if dropped:
+    jv, jh = seam_jumps(pieces, sensors)
+    stats.extra["seam_jump_v_m"] = [float(v) for v in jv]
+    stats.extra["seam_jump_h_m"] = [float(v) for v in jh]
+    if cfg.smoother_windows.seam_heights == "carried":
+        pre.log.append(f"smoother: the stance-height pairs across the seams carried by the seams' priors (each foot's "
+                       f"last stance height before a seam a state of the prior, the pair a factor of the next window)"
+                       + (f"; {dropped} pair(s) reaching past the next window left out" if dropped else ""))
+    elif dropped:
         pre.log.append(f"smoother: {dropped} factor(s) reaching over more than one step left out of the seams' priors "
-                       "(stance-height pairs across a seam): each window's height level then comes from its own GNSS "
-                       "heights, and the vertical can differ from a full solve by decimetres (0.53 m RMS on a simulated "
-                       "240 s walk, docs/solver.md 'Hour-long sessions'; smoother_windows.above_s = 0 for the full solve)")
+                       "(stance-height pairs, smoother_windows.seam_heights = \"dropped\"): each window's height level "
+                       "then comes from its own GNSS heights, and the vertical can differ from a full solve by decimetres "
+                       "(0.53 m RMS on a simulated 240 s walk, docs/solver.md 'Hour-long sessions'; "
+                       "smoother_windows.seam_heights = \"carried\" carries them, above_s = 0 solves the whole horizon)")
     if len(rej):
         pre.log.append(f"GNSS: {len(rej)} epoch(s) beyond the chi-square gate rejected in their windows")
     return make_estimate("smoother", lay, x_all, spec_all, pre, cfg, dims, set_name, sensor_segments, stats,
                          gnss_rejected_k=rej, gnss_rejected_chi2=np.full(len(rej), np.nan),
                          lever_arm_S=est_last.lever_arm_S)
+
+
+def seam_jumps(pieces, sensors) -> tuple[np.ndarray, np.ndarray]:
+    """Per output seam (window w's output ending where window w+1's begins, at w+1's first
+    instant), the largest jump of a sensor's position there between the two windows'
+    solutions (m): vertical, and horizontal. What the stitched trajectory steps by at the seam."""
+    jv, jh = [], []
+    for (a0, b0, s0, lay0, x0), (a1, _, s1, lay1, x1) in zip(pieces[:-1], pieces[1:]):
+        st0, st1 = lay0.unpack(x0), lay1.unpack(x1)
+        d = np.array([st1[sn]["p"][a1 - s1] - st0[sn]["p"][a1 - s0] for sn in sensors])
+        jv.append(np.abs(d[:, 2]).max())
+        jh.append(np.linalg.norm(d[:, :2], axis=1).max())
+    return np.asarray(jv), np.asarray(jh)
 
 
 def _combine(stats_w, every, bounds, K1, t_start) -> SolveStats:
