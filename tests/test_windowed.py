@@ -70,6 +70,17 @@ def test_windows_on_consistent_data_reproduce_the_full_solve(noise_free):
     assert any("stance-height pairs across the seams carried" in line for line in win.log)
     assert len(win.stats.extra["seam_jump_v_m"]) == len(win.stats.extra["windows"]) - 1
     assert max(win.stats.extra["seam_jump_v_m"]) < 0.01
+    assert not win.suspect
+    # a step of the windows' level at a seam beyond consistency.seam_jump_max_m: suspect, and why
+    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL)
+    _, seg, _ = E.resolve_sensor_set(noise_free, cfg.sensor_set)
+    pre = preprocess(noise_free, E.preprocess_config(cfg, seg))
+    win.stats.extra["seam_jump_v_m"] = [0.0, 1.5 * cfg.consistency.seam_jump_max_m]
+    E.check_consistency(win, pre, cfg)
+    assert win.suspect and "step by" in win.suspect_reason and "at a seam" in win.suspect_reason
+    win.stats.extra["seam_jump_v_m"] = [0.0, 0.5 * cfg.consistency.seam_jump_max_m]
+    E.check_consistency(win, pre, cfg)
+    assert not win.suspect
 
 
 def test_batched_seam_elimination_equals_the_filter_chain(noise_free):
