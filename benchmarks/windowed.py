@@ -1,14 +1,17 @@
 """The windowed smoother against the full-horizon solve, and the full solve's memory by stage.
 
     python benchmarks/windowed.py [--duration 30] [--seed 5] [--length 12] [--overlap 5] [--sweeps 1,2,3]
+        [--scenario walking] [--seam-heights carried,dropped]
     python benchmarks/windowed.py --memory [--horizons 40,80,160]
     python benchmarks/windowed.py --profile SESSION.h5 [--set smoother_windows.above_s=300 ...]
 
 Compare (``windowed.json`` / ``windowed.md``): one simulated walking session estimated in-process
 with ``smoother_windows.above_s = 0`` (the full solve) and with windows of ``--length`` /
-``--overlap`` s for each sweep count; the pelvis segment origin's difference from the full solve
-(RMS and max over all instants), each run's error against the truth (docs/metrics.md), wall
-time and iterations, all from the same run.
+``--overlap`` s for each sweep count and each ``--seam-heights`` form
+(``smoother_windows.seam_heights``); the pelvis segment origin's difference from the full solve
+(RMS and max over all instants, horizontal and vertical), the feet's, the largest seam jumps
+(``solver.extra``), each run's error against the truth (docs/metrics.md), wall and CPU time and
+iterations, all from the same run.
 
 ``--memory`` (``memory.json`` / ``memory.md``): for each horizon a child process estimates the
 full solve and reports VmRSS / VmHWM (``/proc/self/status``) after each stage: session loaded,
@@ -142,45 +145,60 @@ def profile(a, out: Path) -> None:
 
 
 def compare(a, out: Path, tmp: Path) -> None:
-    path = tmp / "walk.h5"
-    truth = simulate(SimConfig(scenario="walking", seed=a.seed, duration_s=a.duration))
+    path = tmp / "session.h5"
+    truth = simulate(SimConfig(scenario=a.scenario, seed=a.seed, duration_s=a.duration))
     api.save_session(truth, path, overwrite=True)
     s = api.load_session(path)
 
     def run(label, sw):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         e = api.estimate(s, EstimatorConfig(smoother_windows=sw), progress=True)
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.process_time() - c
         rp = tmp / f"r-{label}.h5"
         api.save_result(e, rp, overwrite=True)
         m = api.evaluate(rp, truth=s)
-        return e, {"label": label, "status": e.stats.status, "iterations": e.stats.iterations, "wall_s": dt,
-                   "pelvis_rmse_h_m": m["pelvis_rmse_h_m"], "pelvis_rmse_v_m": m["pelvis_rmse_v_m"],
-                   "knee_flex_rmse_deg": m["knee_flex_rmse_deg"]}
+        return e, {"label": label, "status": e.stats.status, "suspect": bool(e.suspect), "iterations": e.stats.iterations,
+                   "wall_s": dt, "cpu_s": dc, "pelvis_rmse_h_m": m["pelvis_rmse_h_m"],
+                   "pelvis_rmse_v_m": m["pelvis_rmse_v_m"], "knee_flex_rmse_deg": m.get("knee_flex_rmse_deg")}
+
+    def rms(v):
+        return float(np.sqrt(np.mean(v * v)))
 
     full, row = run("full", SmootherWindows(above_s=0.0))
     rows = [row]
-    for n in a.sweeps:
-        e, row = run(f"windows-{n}", SmootherWindows(above_s=1.0, length_s=a.length, overlap_s=a.overlap, sweeps=n))
-        dd = full.segments["pelvis"].p_L - e.segments["pelvis"].p_L
-        d = np.linalg.norm(dd, axis=1)
-        dh, dv = np.linalg.norm(dd[:, :2], axis=1), np.abs(dd[:, 2])
-        row.update(sweeps=n, windows=len(e.stats.extra["windows"]), diff_rms_m=float(np.sqrt(np.mean(d * d))),
-                   diff_max_m=float(d.max()), diff_h_rms_m=float(np.sqrt(np.mean(dh * dh))),
-                   diff_v_rms_m=float(np.sqrt(np.mean(dv * dv))))
-        rows.append(row)
-        print(row, flush=True)
-    meta = {"duration_s": a.duration, "seed": a.seed, "length_s": a.length, "overlap_s": a.overlap}
+    for form in a.seam_heights:
+        for n in a.sweeps:
+            e, row = run(f"windows-{n}-{form}", SmootherWindows(above_s=1.0, length_s=a.length, overlap_s=a.overlap,
+                                                                sweeps=n, seam_heights=form))
+            dd = full.segments["pelvis"].p_L - e.segments["pelvis"].p_L
+            d = np.linalg.norm(dd, axis=1)
+            dh, dv = np.linalg.norm(dd[:, :2], axis=1), np.abs(dd[:, 2])
+            row.update(sweeps=n, seam_heights=form, windows=len(e.stats.extra["windows"]), diff_rms_m=rms(d),
+                       diff_max_m=float(d.max()), diff_h_rms_m=rms(dh), diff_h_max_m=float(dh.max()),
+                       diff_v_rms_m=rms(dv), diff_v_max_m=float(dv.max()),
+                       seam_jump_v_m=max(e.stats.extra.get("seam_jump_v_m") or [float("nan")]),
+                       seam_jump_h_m=max(e.stats.extra.get("seam_jump_h_m") or [float("nan")]))
+            for foot in ("foot_l", "foot_r"):
+                if foot in e.segments:
+                    row[f"diff_{foot}_rms_m"] = rms(np.linalg.norm(full.segments[foot].p_L - e.segments[foot].p_L, axis=1))
+            rows.append(row)
+            print(row, flush=True)
+    meta = {"scenario": a.scenario, "duration_s": a.duration, "seed": a.seed, "length_s": a.length,
+            "overlap_s": a.overlap}
     (out / "windowed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
-    lines = [f"walking {a.duration:g} s, seed {a.seed}, windows {a.length:g} s / overlap {a.overlap:g} s", "",
-             "| run | sweeps | windows | pelvis diff RMS m | max m | horizontal / vertical RMS m | pelvis RMSE h m | "
-             "iterations | wall s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    nan = float("nan")
+    lines = [f"{a.scenario} {a.duration:g} s, seed {a.seed}, windows {a.length:g} s / overlap {a.overlap:g} s", "",
+             "| run | sweeps | windows | pelvis diff horizontal RMS / max m | vertical RMS / max m | feet RMS m | "
+             "seam jump v / h m | pelvis RMSE h / v m | iterations | CPU s | wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['label']} | {r.get('sweeps', '-')} | {r.get('windows', '-')} | "
-                     f"{r.get('diff_rms_m', float('nan')):.4f} | {r.get('diff_max_m', float('nan')):.4f} | "
-                     f"{r.get('diff_h_rms_m', float('nan')):.4f} / {r.get('diff_v_rms_m', float('nan')):.4f} | "
-                     f"{r['pelvis_rmse_h_m']:.3f} | {r['iterations']} | {r['wall_s']:.1f} |")
+                     f"{r.get('diff_h_rms_m', nan):.4f} / {r.get('diff_h_max_m', nan):.4f} | "
+                     f"{r.get('diff_v_rms_m', nan):.4f} / {r.get('diff_v_max_m', nan):.4f} | "
+                     f"{r.get('diff_foot_l_rms_m', nan):.4f}, {r.get('diff_foot_r_rms_m', nan):.4f} | "
+                     f"{r.get('seam_jump_v_m', nan):.4f} / {r.get('seam_jump_h_m', nan):.4f} | "
+                     f"{r['pelvis_rmse_h_m']:.3f} / {r['pelvis_rmse_v_m']:.3f} | {r['iterations']} | "
+                     f"{r['cpu_s']:.0f} | {r['wall_s']:.0f} |")
     (out / "windowed.md").write_text("\n".join(lines) + "\n")
 
 
@@ -194,11 +212,14 @@ def main() -> None:
     ap.add_argument("--length", type=float, default=12.0)
     ap.add_argument("--overlap", type=float, default=5.0)
     ap.add_argument("--sweeps", default="1,2,3")
+    ap.add_argument("--scenario", default="walking", choices=("walking", "biking"))
+    ap.add_argument("--seam-heights", default="carried", help="smoother_windows.seam_heights forms, e.g. carried,dropped")
     ap.add_argument("--profile", metavar="SESSION", help="where a windowed estimate's time goes, on this session")
     ap.add_argument("--set", action="append", help="a configuration override (with --profile), e.g. "
                     "smoother_windows.above_s=300")
     a = ap.parse_args()
     a.sweeps = [int(x) for x in a.sweeps.split(",")]
+    a.seam_heights = a.seam_heights.split(",")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as td:
