@@ -70,8 +70,8 @@ class ConsistencyConfig:
         asked for 1e-8: joint gaps in m, quaternion norms).
     window_s: the GNSS window (s). Default 10 s.
     seam_jump_max_m: the windowed smoother's largest vertical step at a seam between two
-        windows (m). Default SEAMJUMP (docs/solver.md, "Hour-long sessions": carried seam heights
-        measured 2 mm-2 cm on 240 s walks, the dropped pairs 0.x m).
+        windows (m). Default 0.1 (docs/solver.md, "Hour-long sessions": with the stance heights
+        carried 1.5 mm-3.4 cm on 240 s walks; the pairs dropped, the level stepped 0.5-0.7 m).
     enabled: False skips the check (the report is still written, marked not checked).
     """
 
