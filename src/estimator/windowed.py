@@ -581,8 +581,8 @@ def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_
     stats.extra["seam_jump_v_m"] = [float(v) for v in jv]
     stats.extra["seam_jump_h_m"] = [float(v) for v in jh]
     if cfg.smoother_windows.seam_heights == "carried":
-        pre.log.append(f"smoother: the stance-height pairs across the seams carried by the seams' priors (each foot's "
-                       f"last stance height before a seam a state of the prior, the pair a factor of the next window)"
+        pre.log.append("smoother: the stance-height pairs across the seams carried by the seams' priors (each foot's "
+                       "last stance height before a seam a state of the prior, the pair a factor of the next window)"
                        + (f"; {dropped} pair(s) reaching past the next window left out" if dropped else ""))
     elif dropped:
         pre.log.append(f"smoother: {dropped} factor(s) reaching over more than one step left out of the seams' priors "
