@@ -289,6 +289,22 @@ def _random_structured_nlp(N=12, nb=5, nc=3, seed=0):
     return nlp, np.concatenate(pvals), rng.standard_normal(n), rng.standard_normal(nlp.n_g)
 
 
+def _dense_hessian_and_jacobian(gs, nlp, p, x, lam):
+    """The solver's Lagrangian Hessian and constraint Jacobian at (x, lam): their nonzeros
+    (h, j) as the structured factorization takes them, and as dense matrices (H, J)."""
+    import scipy.sparse as sps
+
+    xd, pd = ca.DM(x), ca.DM(p)
+    h = np.asarray(gs.f_hess(xd, pd, 1.0, ca.DM(lam))).ravel()
+    _, j = gs.f_jac(xd, pd)
+    j = np.asarray(j).ravel()
+    n, m = nlp.n_x, nlp.n_g
+    Hu = sps.csc_matrix((h, np.asarray(gs.sp_H.row()), np.asarray(gs.sp_H.colind())), shape=(n, n))
+    H = (Hu + Hu.T - sps.diags(Hu.diagonal())).toarray()
+    Jm = sps.csc_matrix((j, gs._Jrow, gs._Jcolind), shape=(m, n)).toarray()
+    return h, j, H, Jm
+
+
 def test_structured_solve_equals_the_sparse_kkt_solve():
     """The structured step's refined solve (block-tridiagonal Cholesky, constants and far
     couplings in the border, constraints eliminated per instant) equals a sparse LU solve of the
@@ -299,14 +315,8 @@ def test_structured_solve_equals_the_sparse_kkt_solve():
     nlp, p, x, lam = _random_structured_nlp()
     gs = make_solver(nlp, SolverOptions(backend="gauss-newton", gn_step="structured"))
     assert gs._skkt is not None and gs._skkt.n_far == 3 and gs._skkt.nc == 3
-    xd, pd = ca.DM(x), ca.DM(p)
-    h = np.asarray(gs.f_hess(xd, pd, 1.0, ca.DM(lam))).ravel()
-    _, j = gs.f_jac(xd, pd)
-    j = np.asarray(j).ravel()
+    h, j, H, Jm = _dense_hessian_and_jacobian(gs, nlp, p, x, lam)
     n, m = nlp.n_x, nlp.n_g
-    Hu = sps.csc_matrix((h, np.asarray(gs.sp_H.row()), np.asarray(gs.sp_H.colind())), shape=(n, n))
-    H = (Hu + Hu.T - sps.diags(Hu.diagonal())).toarray()
-    Jm = sps.csc_matrix((j, gs._Jrow, gs._Jcolind), shape=(m, n)).toarray()
     # the smallest delta that makes H + delta I positive definite on the null space, and more
     Z = np.linalg.svd(Jm)[2][m:].T
     delta = max(0.0, -float(np.linalg.eigvalsh(Z.T @ H @ Z).min())) + 0.5
@@ -323,16 +333,8 @@ def test_structured_factor_is_the_inertia_test():
     constraints' null space (its Cholesky is the inertia test; no copy of a factor)."""
     nlp, p, x, lam = _random_structured_nlp(seed=1)
     gs = make_solver(nlp, SolverOptions(backend="gauss-newton", gn_step="structured"))
-    xd, pd = ca.DM(x), ca.DM(p)
-    h = np.asarray(gs.f_hess(xd, pd, 1.0, ca.DM(lam))).ravel()
-    _, j = gs.f_jac(xd, pd)
-    j = np.asarray(j).ravel()
-    n, m = nlp.n_x, nlp.n_g
-    import scipy.sparse as sps
-
-    Hu = sps.csc_matrix((h, np.asarray(gs.sp_H.row()), np.asarray(gs.sp_H.colind())), shape=(n, n))
-    H = (Hu + Hu.T - sps.diags(Hu.diagonal())).toarray()
-    Jm = sps.csc_matrix((j, gs._Jrow, gs._Jcolind), shape=(m, n)).toarray()
+    h, j, H, Jm = _dense_hessian_and_jacobian(gs, nlp, p, x, lam)
+    m = nlp.n_g
     Z = np.linalg.svd(Jm)[2][m:].T
     lo = float(np.linalg.eigvalsh(Z.T @ H @ Z).min())
     for shift in (-1.0, -0.3, 0.3, 1.0):
