@@ -134,3 +134,48 @@ def test_initial_guess_option_is_validated():
     assert EstimatorConfig().with_overrides(["solver_options.initial_guess=kinematic"]).solver_options.initial_guess == "kinematic"
     with pytest.raises(InputError, match="initial_guess"):
         SolverOptions(initial_guess="fk")
+
+
+def _moving_then_still(n=200, n_move=120, T=0.1, seed=4):
+    """A foot moving at ~5 m/s (a pedalling rider) that brakes and stands still for its last
+    ``n - n_move`` instants, with its exact increments in a rotating sensor frame; stance flags
+    where it is still."""
+    from gnssmocap.estimator.initial_guess import strapdown_positions
+    from gnssmocap.models.frames import GRAVITY_L
+    from gnssmocap.models.rotations import quat_exp, quat_mul, quat_normalize, quat_to_matrix
+
+    rng = np.random.default_rng(seed)
+    q = np.empty((n, 4))
+    q[0] = [1.0, 0.0, 0.0, 0.0]
+    for k in range(n - 1):
+        turn = rng.normal(scale=0.05, size=3) if k < n_move else np.zeros(3)
+        q[k + 1] = quat_normalize(quat_mul(q[k], quat_exp(turn)))
+    t = np.arange(n) * T
+    speed = np.where(t < (n_move - 40) * T, 5.0, np.clip(5.0 * (n_move * T - t) / (40 * T), 0.0, 5.0))
+    v = np.column_stack([speed, 0.3 * np.sin(t) * (speed > 0), np.zeros(n)])
+    p = np.vstack([[2.0, -1.0, 0.3], 2.0 + np.zeros((n - 1, 3))])
+    p[1:] = p[0] + np.cumsum(T * 0.5 * (v[:-1] + v[1:]), axis=0)
+    R = quat_to_matrix(q[:-1])
+    dv = np.einsum("kji,kj->ki", R, v[1:] - v[:-1] - T * GRAVITY_L)
+    dp = np.einsum("kji,kj->ki", R, p[1:] - p[:-1] - T * v[:-1] - 0.5 * T * T * GRAVITY_L)
+    stance = speed == 0.0
+    assert strapdown_positions(q, dv, dp, T, p[0], v[0])[0] == pytest.approx(p, abs=1e-9)  # the increments are exact
+    return q, dv, dp, T, p, stance
+
+
+def test_zupt_strapdown_starts_from_the_first_stance_not_from_rest_at_instant_0():
+    """A window that starts while the feet move (a ride's window before its stop): the
+    zero-velocity-aided track integrates from the stance (v = 0 known) backward, so it follows
+    the motion; started at rest at instant 0 it runs off by the speed times the time to the stop."""
+    from gnssmocap.estimator.initial_guess import strapdown_positions, zupt_strapdown
+
+    q, dv, dp, T, p, stance = _moving_then_still()
+    track = zupt_strapdown(q, dv, dp, T, p[0], stance)
+    assert np.abs(track - p).max() < 1e-6
+    from_rest, _ = strapdown_positions(q, dv, dp, T, p[0], np.zeros(3), stance)
+    assert np.abs(from_rest - p).max() > 10.0  # what the guess did before: ~5 m/s x 10 s
+    # a track that starts in stance (a recording's still start) is the forward strapdown, bit for bit
+    k1 = int(np.flatnonzero(stance)[0])
+    qs, dvs, dps, st = q[k1:], dv[k1:], dp[k1:], stance[k1:]
+    fwd, _ = strapdown_positions(qs, dvs, dps, T, p[k1], np.zeros(3), st)
+    assert np.array_equal(zupt_strapdown(qs, dvs, dps, T, p[k1], st), fwd)

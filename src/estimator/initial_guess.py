@@ -73,6 +73,33 @@ def strapdown_positions(
     return p, v
 
 
+def zupt_strapdown(q: np.ndarray, dv: np.ndarray, dp: np.ndarray, T: float, p0: np.ndarray,
+                   stance: np.ndarray) -> np.ndarray:
+    """A foot's zero-velocity-aided strapdown positions (n, 3) starting at ``p0``.
+
+    The one velocity known without other data is zero in stance, so the integration starts at
+    the first stance instant i0 (v = 0): forward from there with the velocity reset to zero in
+    stance (``strapdown_positions``), and backward to instant 0 by the same equations inverted,
+        v_k = v_{k+1} - R_k dv_k - T g_L,  p_k = p_{k+1} - T v_k - R_k dp_k - T^2/2 g_L,
+    the track then shifted to start at ``p0``. A recording starts at rest (i0 = 0: the forward
+    pass alone, as before); a window of the windowed smoother need not: started with v = 0 in
+    the middle of a ride, the track would run ~5 m/s x the time to the next stance (tens to
+    hundreds of metres at a bicycle's stop) off its course. ``stance`` must hold at least one
+    instant (n,), dp / dv (n-1, 3) in S at t_k, T (s)."""
+    i0 = int(np.flatnonzero(stance)[0])
+    if i0 == 0:
+        return strapdown_positions(q, dv, dp, T, np.asarray(p0, dtype=float), np.zeros(3), stance)[0]
+    n = len(q)
+    p = np.empty((n, 3))
+    p[i0:], _ = strapdown_positions(q[i0:], dv[i0:], dp[i0:], T, np.zeros(3), np.zeros(3), stance[i0:])
+    R = quat_to_matrix(q[:i0])
+    v = np.zeros(3)
+    for k in range(i0 - 1, -1, -1):
+        v = v - R[k] @ dv[k] - T * GRAVITY_L
+        p[k] = p[k + 1] - T * v - R[k] @ dp[k] - 0.5 * T * T * GRAVITY_L
+    return p + (np.asarray(p0, dtype=float) - p[0])
+
+
 def inertial_track(
     q: np.ndarray, dv: np.ndarray, dp: np.ndarray, T: float, anchor: np.ndarray, sig_anchor: float,
     sig_p: float, sig_v: float, zupt: np.ndarray | None = None, sig_zupt: float = 0.02,
@@ -245,8 +272,7 @@ def initial_guess(
         for s in feet:
             inc = pre.increments[s]
             p0 = start.get(s, np.asarray(p_root0, dtype=float))
-            pf, _ = strapdown_positions(q[s], inc.dv[ks[:-1]], inc.dp[ks[:-1]], T, p0, np.zeros(3), pre.stance[s][ks])
-            feet_tracks[s] = pf
+            feet_tracks[s] = zupt_strapdown(q[s], inc.dv[ks[:-1]], inc.dp[ks[:-1]], T, p0, pre.stance[s][ks])
         mean_feet = np.mean([feet_tracks[s] - feet_tracks[s][0] for s in feet], axis=0)
         zupt_root = np.asarray(p_root0, dtype=float) + mean_feet
         if root in pos:
