@@ -131,7 +131,9 @@ def test_a_window_that_does_not_converge_makes_the_estimate_not_converged(noise_
     assert not est.converged
     ws = est.stats.extra["window_status"]
     bad = [i for i, st in enumerate(ws) if st not in ("Solve_Succeeded", "Solved_To_Acceptable_Level")]
-    assert len(bad) >= 3  # the walking windows need more than 2 iterations
+    # windows that need more than 2 iterations (2 of the 5 here; 3 before the feet's guess
+    # started from their first stance instead of from rest at each window's start)
+    assert len(bad) >= 1
     assert est.stats.status == f"{ws[bad[0]]} (window {bad[0] + 1} of {len(ws)}; {len(bad)} window(s) not converged)"
     api.save_result(est, tmp_path / "r.h5")  # still written, marked not converged
     back = api.load_result(tmp_path / "r.h5")
