@@ -272,3 +272,42 @@ def test_a_resumed_window_whose_exact_pass_fails_is_solved_again_clipped(noise_f
     ref = api.estimate(noise_free, cfg)
     d = np.linalg.norm(ref.segments["pelvis"].p_L - est.segments["pelvis"].p_L, axis=1)
     assert d.max() < 1e-4
+
+
+@pytest.mark.slow
+def test_early_tol_loosens_every_solve_but_each_windows_last(noise_free, monkeypatch):
+    """``smoother_windows.early_tol``: the solves before a window's last one run at the looser
+    tolerance (IPOPT's absolute dual tolerance off), the last one — whose instants are the
+    output — at ``solver_options.tol``; window 0's last solve is in the backward sweep, the
+    last forward sweep skips it. The estimate is the default one to within the tolerance's
+    effect (mm on this noise-free walk)."""
+    from gnssmocap.estimator import windowed as W
+
+    calls = []
+    real = W.run_smoother
+
+    def spy(session, pre_w, cfg, *a, **k):
+        calls.append((float(pre_w.t_s[0]), cfg.solver_options.tol, cfg.solver_options.ipopt.get("dual_inf_tol")))
+        return real(session, pre_w, cfg, *a, **k)
+
+    monkeypatch.setattr(W, "run_smoother", spy)
+    base = api.estimate(noise_free, EstimatorConfig(smoother_windows=SMALL))
+    tol = base.config.solver_options.tol
+    assert {c[1] for c in calls} == {tol}
+    calls.clear()
+    est = api.estimate(noise_free, EstimatorConfig(smoother_windows=replace(SMALL, early_tol=1e-3)))
+    assert est.converged
+    starts = sorted({c[0] for c in calls})
+    nw = len(starts)
+    assert len(calls) == nw + 2 * (nw - 1)
+    last = {t0: i for i, (t0, _, _) in enumerate(calls)}
+    for i, (t0, tol_i, dual) in enumerate(calls):
+        if i == last[t0]:
+            assert tol_i == tol and dual is None
+        else:
+            assert tol_i == 1e-3 and dual == 1e20
+    assert calls[last[starts[0]]] == calls[nw + nw - 2]  # window 0: the end of the backward sweep
+    d = np.linalg.norm(est.segments["pelvis"].p_L - base.segments["pelvis"].p_L, axis=1)
+    assert d.max() < 5e-3
+    with pytest.raises(InputError, match="early_tol"):
+        SmootherWindows(early_tol=-1.0)
