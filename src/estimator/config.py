@@ -360,18 +360,9 @@ class SmootherWindows:
     #: the barrier parameter from ``warm_mu_init``); off: the primal point only
     warm_duals: bool = False
     warm_mu_init: float = 1e-6
-    #: IPOPT's ``tol`` for every window solve before the last sweep (0: off, every solve at
-    #: ``solver_options.tol``): a later sweep solves each window again from that solution with
-    #: new seam priors, so the earlier solves only have to bring the priors' linearisation
-    #: points close; IPOPT's absolute dual tolerance is left out there as in the loose first
-    #: pass (``solver_options.first_pass_tol``). The last sweep's solves, which give the
-    #: output, are at ``tol``. With one sweep it does nothing.
-    early_tol: float = 0.0
 
     def __post_init__(self) -> None:
         _choice("smoother_windows.resume", self.resume, ("on", "off"))
-        if not (self.early_tol >= 0):
-            raise InputError(f"smoother_windows.early_tol must be >= 0 (0: off), got {self.early_tol}")
         if not (self.warm_mu_init > 0):
             raise InputError(f"smoother_windows.warm_mu_init must be > 0, got {self.warm_mu_init}")
         if not (self.above_s >= 0):

@@ -162,7 +162,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
 
     resumes: list = [None] * nw  # what a later solve of each window resumes from (``run_smoother(resume=)``)
 
-    def solve(w, arrival, departure, warm, label, cfg_w):
+    def solve(w, arrival, departure, warm, label):
         s, e = bounds[w]
         t0 = time.perf_counter()
         q0 = None
@@ -174,7 +174,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
         pre_w = slice_preprocessed(pre, s, e, q0)
         keep: dict = {}
         try:
-            est_w = run_smoother(session, pre_w, cfg_w, dims, set_name, sensor_segments, chain, progress=False,
+            est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
                                  t_start=t0, codegen=codegen, arrival=arrival, departure=departure, warm_start=warm,
                                  keep=keep, resume=resume_from(w))
         except interrupt.Interrupted as stop:
@@ -230,24 +230,16 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     # every factor is in exactly one of a window's own terms, its forward prior or its backward
     # prior; each solve then updates the priors it gives its two neighbours
     departures: list = [None] * nw
-
-    def sweep_order(sweep):
-        fwd = sweep % 2 == 0
-        order = list(range(nw)) if fwd else list(range(nw - 2, -1, -1))
-        return order[1:] if fwd and sweep > 0 else order  # window 0 was just solved by the backward sweep
-
-    # each window's last solve (the one its output comes from) is at ``tol``; the ones before it
-    # at ``smoother_windows.early_tol`` when set
-    last_solve = {w: sweep for sweep in range(sweeps) for w in sweep_order(sweep)}
-    cfg_early = _early_config(cfg)
     for sweep in range(sweeps):
         fwd = sweep % 2 == 0
-        order = sweep_order(sweep)
+        order = list(range(nw)) if fwd else list(range(nw - 2, -1, -1))
+        if fwd and sweep > 0:
+            order = order[1:]  # window 0 was just solved by the backward sweep
         label = ("forward" if fwd else "backward") + (f" {sweep + 1}" if sweeps > 2 else "") if sweeps > 1 else ""
         for w in order:
             warm = warm_forward(w) if sols[w] is None else (lambda layout, x0, x_w=sols[w][1]: x_w.copy())
             cached = _cached_keys()
-            est_w, keep = solve(w, arrivals[w], departures[w], warm, label, cfg if sweep == last_solve[w] else cfg_early)
+            est_w, keep = solve(w, arrivals[w], departures[w], warm, label)
             sols[w] = (keep["problem"].layout, keep["x"])
             resumes[w] = keep.get("resume")
             final_stats[w] = est_w.stats
@@ -271,19 +263,6 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     rej = [r[(r >= a) & (r < b)] for r, (a, b, *_rest) in zip(rejected.values(), pieces)]
     return _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, final_stats, bad, rej, dropped_total,
                    bounds, t_start, session, state["est"], sweeps, forward_bad, every)
-
-
-def _early_config(cfg):
-    """The configuration of the solves before the last sweep (``smoother_windows.early_tol``):
-    IPOPT's tolerances loosened to it, as the loose first pass does (estimate.run_smoother);
-    ``cfg`` itself when it is off or not looser than ``tol``."""
-    so = cfg.solver_options
-    tol = cfg.smoother_windows.early_tol
-    if not tol > so.tol:
-        return cfg
-    loose = dataclasses.replace(so, tol=tol, acceptable_tol=max(so.acceptable_tol, tol),
-                                ipopt={"dual_inf_tol": 1e20, **so.ipopt})
-    return dataclasses.replace(cfg, solver_options=loose)
 
 
 def _cached_keys() -> set:
