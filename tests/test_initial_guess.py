@@ -179,3 +179,56 @@ def test_zupt_strapdown_starts_from_the_first_stance_not_from_rest_at_instant_0(
     qs, dvs, dps, st = q[k1:], dv[k1:], dp[k1:], stance[k1:]
     fwd, _ = strapdown_positions(qs, dvs, dps, T, p[k1], np.zeros(3), st)
     assert np.array_equal(zupt_strapdown(qs, dvs, dps, T, p[k1], st), fwd)
+
+
+def test_longest_unaided_counts_the_runs_without_stance():
+    from gnssmocap.estimator.initial_guess import longest_unaided
+
+    st = np.array([1, 1, 0, 0, 0, 1, 0, 0], dtype=bool)
+    assert longest_unaided(st) == 3
+    assert longest_unaided(st[2:]) == 3 and longest_unaided(st[5:]) == 2  # from the first / to the last instant
+    assert longest_unaided(np.ones(4, dtype=bool)) == 0 and longest_unaided(np.zeros(4, dtype=bool)) == 4
+
+
+def _root_guess(s, contacts: bool):
+    from dataclasses import replace
+
+    from gnssmocap import api
+    from gnssmocap.estimator.estimate import antenna_lever_arm, initial_priors, preprocess_config, resolve_sensor_set
+    from gnssmocap.estimator.initial_guess import initial_guess
+    from gnssmocap.estimator.preprocess import preprocess
+    from gnssmocap.estimator.problem import Problem, make_spec
+    from gnssmocap.models.body import BodyDimensions
+
+    cfg = api.EstimatorConfig()
+    cfg = replace(cfg, terms=replace(cfg.terms, contacts=contacts))
+    set_name, seg, chain = resolve_sensor_set(s, cfg.sensor_set)
+    pre = preprocess(s, preprocess_config(cfg, seg))
+    spec = make_spec(seg, chain, len(pre.t_s), cfg, True, s.gnss.antenna_segment)
+    prob = Problem(spec)
+    l_S = antenna_lever_arm(s, pre, spec, cfg)
+    dims = BodyDimensions.from_height(s.subject.height_m, s.subject.segment_lengths_m or None)
+    _, p0 = initial_priors(pre, spec, cfg, l_S)
+    x0 = initial_guess(pre, spec, prob.layout, dims, p0, l_S, True, inertial=True, sigmas=cfg.sigmas.for_step(pre.T_s))
+    return prob.layout.unpack(x0)[spec.antenna_sensor]["p"], pre
+
+
+@pytest.mark.slow
+def test_the_root_follows_the_feet_only_where_they_rest_often():
+    """The feet's zero-velocity track gives the root its track on a walk (rests every step);
+    on a ride (rests > ``ZUPT_MAX_GAP_S`` apart: the still start, one stop) the root takes the
+    GNSS track, the same as with contacts off."""
+    from gnssmocap.estimator.initial_guess import ZUPT_MAX_GAP_S, longest_unaided
+    from gnssmocap.sim import SimConfig, simulate
+
+    ride = simulate(SimConfig(scenario="biking", seed=2, duration_s=50.0))  # stop at 30-40 s
+    on, pre = _root_guess(ride, True)
+    assert max(longest_unaided(pre.stance[f]) for f in ("foot_l", "foot_r")) * pre.T_s > ZUPT_MAX_GAP_S
+    assert any(pre.stance[f].any() for f in ("foot_l", "foot_r"))
+    off, _ = _root_guess(ride, False)
+    assert np.array_equal(on, off)
+    walk = simulate(SimConfig(scenario="walking", seed=4, still_s=3.0, duration_s=8.0))
+    on, pre = _root_guess(walk, True)
+    assert max(longest_unaided(pre.stance[f]) for f in ("foot_l", "foot_r")) * pre.T_s < ZUPT_MAX_GAP_S
+    off, _ = _root_guess(walk, False)
+    assert np.abs(on - off).max() > 0.1

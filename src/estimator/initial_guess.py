@@ -73,6 +73,22 @@ def strapdown_positions(
     return p, v
 
 
+#: the feet's zero-velocity-aided track gives the root its track only where each foot comes to
+#: rest at least this often (s); over a longer stretch the strapdown's error (~a t^2 / 2 from an
+#: accelerometer bias a: 0.02 m/s^2 gives 6 m in 25 s) outgrows the smoothed GNSS track's few
+#: metres. Walking and running feet rest every 0.5-1.5 s, a rider's only at a stop (tens of s to
+#: an hour apart), so rides take the GNSS track where there is one
+ZUPT_MAX_GAP_S = 10.0
+
+
+def longest_unaided(stance: np.ndarray) -> int:
+    """The longest run of instants without stance (from the first instant to the last included)."""
+    st = np.asarray(stance, dtype=bool)
+    edges = np.flatnonzero(np.diff(np.r_[True, st, True].astype(np.int8)))
+    runs = edges[1::2] - edges[0::2]  # lengths of the False runs
+    return int(runs.max()) if len(runs) else 0
+
+
 def zupt_strapdown(q: np.ndarray, dv: np.ndarray, dp: np.ndarray, T: float, p0: np.ndarray,
                    stance: np.ndarray) -> np.ndarray:
     """A foot's zero-velocity-aided strapdown positions (n, 3) starting at ``p0``.
@@ -265,6 +281,8 @@ def initial_guess(
         return out
 
     feet = [s for s in spec.feet if s in pre.stance and pre.stance[s][ks].any()] if spec.terms.contacts else []
+    if feet and root in pos and max(longest_unaided(pre.stance[s][ks]) for s in feet) * T > ZUPT_MAX_GAP_S:
+        feet = []  # rests too rare (a ride's stops): the GNSS track is the better one
     if feet:
         # zero-velocity-aided strapdown of the feet: locally far more accurate than GNSS
         start = fk(np.asarray(p_root0, dtype=float), np.array([0]))
