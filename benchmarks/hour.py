@@ -128,13 +128,14 @@ def main() -> None:
     d.mkdir(parents=True, exist_ok=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    load = os.getloadavg()[0]
+    load_start = os.getloadavg()[0]
     rows = []
     for sc in a.scenarios.split(","):
         row = run_one(sc, a, d)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "solves"}), flush=True)
-    (out / "hour.json").write_text(json.dumps({"load_at_end": load, "rows": rows}, indent=1))
+    load = os.getloadavg()[0]
+    (out / "hour.json").write_text(json.dumps({"load_at_start": load_start, "load_at_end": load, "rows": rows}, indent=1))
     lines = ["| session | windows / solves done (last) | wall | CPU (user+sys) | peak RSS | s per solve (median, wall) | "
              "iterations per solve: median / max (first sweep median, later median) | all converged | "
              "pelvis RMSE h / v | knee flex RMSE |",
@@ -150,7 +151,8 @@ def main() -> None:
             f"(result: {r.get('converged', '-')}) | {_f(r.get('pelvis_rmse_h_m'), '.3f')} / "
             f"{_f(r.get('pelvis_rmse_v_m'), '.3f')} m | {_f(r.get('knee_flex_rmse_deg'), '.2f')} deg |")
     lines.append("")
-    lines.append(f"load average (1 min) when the table was written: {load:.1f}; commands in hour.json")
+    lines.append(f"load average (1 min) at the start {load_start:.1f} and when the table was written {load:.1f}; "
+                 "commands in hour.json")
     (out / "hour.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
