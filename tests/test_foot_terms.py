@@ -137,7 +137,10 @@ def test_rolling_contact_point_beats_the_sensor_point_on_a_rolling_walk():
     s = simulate(SimConfig(seed=1, rolling_feet=True, still_s=4.0, duration_s=16.0, ideal_subject=True))
     tr = s.truth  # the simulator's contacts (heel and toe rockers included) as given contacts
     s = dataclasses.replace(s, contacts=Contacts(tr.t_s, {f: tr.contacts[f].copy() for f in ("foot_l", "foot_r")}))
-    cfg = api.EstimatorConfig(sensor_set="feet", use_given_contacts=True).with_terms(
+    # the feet's bias about up from the whole 4 s still run: the simulated gyro does not settle,
+    # and without GNSS the bias' noise is a heading drift common to both contact points (with the
+    # default 2 s left out: rolling 0.017 -> 0.021 m, sensor 0.102 -> 0.103 m)
+    cfg = api.EstimatorConfig(sensor_set="feet", use_given_contacts=True, foot_bias_up_settle_s=0.0).with_terms(
         gnss_position=False, gnss_velocity=False)
     err = {}
     for mode in ("sensor", "rolling"):
