@@ -26,21 +26,28 @@ def test_bias_over_a_longer_still_run():
     assert np.median(err["longer"]) > 2 * np.median(err["base"]), err
 
 
+def _walk_with_foot_r_settling(amp_deg_s: float, tau_s: float):
+    """A 30 s simulated walk (20 s standing) whose foot_r gyro turns about up by amp_deg_s
+    decaying with time constant tau_s from the recording's start (a sensor settling); returns
+    the session and foot_r's up direction in its frame (the first 2 s' mean specific force)."""
+    from dataclasses import replace
+
+    s = api.simulate(scenario="walking", seed=2, duration_s=30.0)
+    foot = s.imus["foot_r"]
+    t = foot.t_s - foot.t_s[0]
+    up = np.mean(foot.acc_S[t < 2.0], axis=0)
+    up /= np.linalg.norm(up)
+    settle = np.deg2rad(amp_deg_s) * np.exp(-t / tau_s)
+    return replace(s, imus={**s.imus, "foot_r": replace(foot, gyr_S=foot.gyr_S + settle[:, None] * up)}), up
+
+
 def test_a_foot_takes_its_bias_about_up_from_its_whole_still_run():
     """A foot sensor settling after it was put down (a decaying 0.3 deg/s turn about up in its
     first seconds, like the x-io foot) contaminates the 2-s still interval's mean; the foot's
     whole still run (``bias_up_from_run="feet"``, the default) reads the bias about up, while
     the tilt components and every sensor above the ankle (whose standing sway the long run
     would take in) keep the still interval."""
-    from dataclasses import replace
-
-    s = api.simulate(scenario="walking", seed=2, duration_s=30.0)  # 20 s standing
-    foot = s.imus["foot_r"]
-    t = foot.t_s - foot.t_s[0]
-    up = np.mean(foot.acc_S[t < 2.0], axis=0)
-    up /= np.linalg.norm(up)
-    settle = np.deg2rad(0.3) * np.exp(-t / 1.5)
-    s = replace(s, imus={**s.imus, "foot_r": replace(foot, gyr_S=foot.gyr_S + settle[:, None] * up)})
+    s, up = _walk_with_foot_r_settling(0.3, 1.5)
     new = preprocess(s, PreprocessConfig())
     old = preprocess(s, PreprocessConfig(bias_up_from_run="none"))
     true = s.truth.gyro_bias_S["foot_r"][0]
@@ -60,15 +67,7 @@ def test_the_settling_is_left_out_of_the_foot_run_mean_about_up():
     over 0.5 s, then its bias): the run's mean takes in the settling, the run without its first
     2 s (``bias_up_settle_s``, the default) does not; the tilt components and the sensors above the ankle stay
     as they were; a run too short to leave ``min_still_s`` after the skip is used whole."""
-    from dataclasses import replace
-
-    s = api.simulate(scenario="walking", seed=2, duration_s=30.0)  # 20 s standing
-    foot = s.imus["foot_r"]
-    t = foot.t_s - foot.t_s[0]
-    up = np.mean(foot.acc_S[t < 2.0], axis=0)
-    up /= np.linalg.norm(up)
-    settle = np.deg2rad(3.0) * np.exp(-t / 0.5)
-    s = replace(s, imus={**s.imus, "foot_r": replace(foot, gyr_S=foot.gyr_S + settle[:, None] * up)})
+    s, up = _walk_with_foot_r_settling(3.0, 0.5)
     whole = preprocess(s, PreprocessConfig(bias_up_settle_s=0.0))
     skip = preprocess(s, PreprocessConfig())  # the default: 2 s
     assert skip.increments["foot_r"].bw_lin.tolist() == preprocess(s, PreprocessConfig(bias_up_settle_s=2.0)).increments["foot_r"].bw_lin.tolist()
