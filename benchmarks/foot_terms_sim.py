@@ -38,6 +38,7 @@ VARIANTS = {
     "stance samples on": ['terms.stance_samples="penalty"'],
     "forefoot pivot at the toe tip": ['terms.forefoot_pivot="toe"'],
     "foot's bias about up without its still run's first 2 s": ["foot_bias_up_settle_s=2.0"],
+    "foot's bias about up: its still run's first 2 s always left out (no settle test)": ['foot_bias_up_settle_rule="always"'],
     "stance samples on, uncovered intervals only": ['terms.stance_samples="penalty"', 'terms.stance_samples_where="uncovered"'],
 }
 KEYS = ("foot_track_rmse_m", "pelvis_rmse_h_m", "heading_rmse_deg", "knee_flex_rmse_deg", "hip_flex_rmse_deg")

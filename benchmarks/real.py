@@ -91,6 +91,8 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     "both (the default before them)": ["foot_bias_up_from_run=false", "stance.swing_restores_peeled=false"],
     # the foot's still run with its first seconds (the gyro settling after the start) in its mean about up
     "foot's bias about up over its whole still run (settling kept)": ["foot_bias_up_settle_s=0"],
+    # the first 2 s left out whatever they read (the rule before the settle test)
+    "foot's bias about up: its still run's first 2 s always left out (no settle test)": ['foot_bias_up_settle_rule="always"'],
     "none of the foot terms": ['terms.stance_height="off"', 'terms.stance_tilt="off"', 'terms.contact_point="sensor"',
                                "sigmas.zero_velocity_turn_m=1e-9"],
     # zero velocity at every stance sample through the increments (docs/foot-terms.md), and

@@ -85,6 +85,43 @@ def test_the_settling_is_left_out_of_the_foot_run_mean_about_up():
     np.testing.assert_array_equal(too_long.increments["foot_r"].bw_lin, whole.increments["foot_r"].bw_lin)
 
 
+def test_a_gyro_that_does_not_settle_keeps_its_whole_run():
+    """The settle rule's test (``bias_up_settle_rule = "test"``, the default): a simulated foot
+    whose gyro has white noise and a constant bias only (no settling) keeps the whole still run
+    in its mean about up, as ``bias_up_settle_s = 0`` does; ``"always"`` (the rule before) leaves
+    the first 2 s out whatever they read; the log says which and why."""
+    s = api.simulate(scenario="walking", seed=2, duration_s=30.0)
+    test = preprocess(s, PreprocessConfig())
+    whole = preprocess(s, PreprocessConfig(bias_up_settle_s=0.0))
+    always = preprocess(s, PreprocessConfig(bias_up_settle_rule="always"))
+    for f in ("foot_l", "foot_r"):
+        np.testing.assert_array_equal(test.increments[f].bw_lin, whole.increments[f].bw_lin)
+        assert not np.array_equal(always.increments[f].bw_lin, whole.increments[f].bw_lin)
+        line = next(x for x in test.log if f"gyro bias {f}: about up" in x)
+        assert "the whole run (its first 2 s within" in line, line
+        assert "left out" in next(x for x in always.log if f"gyro bias {f}: about up" in x)
+
+
+def test_the_settle_test_separates_a_settling_start_from_noise():
+    """``settle_differs`` on 20-s still runs of white noise (0.02 deg/s per 1-s mean), 200 seeds:
+    beyond the threshold on at most 5 % (measured 2.6 % over 1000 seeds: a false "settling" costs
+    only 2 of the 20 s of the average); the same noise after a start decaying from 0.3 (its first
+    1-s mean 0.16 above the rest, as on the x-io short walk, -0.21 against -0.05): beyond it on
+    every seed (measured at least 4.4); a rest of 2 s (two 1-s means) cannot be judged (None)."""
+    from gnssmocap.estimator.preprocess import SETTLE_Z, settle_differs
+
+    t = np.arange(0.0, 20.0, 1 / 100)
+    z_noise, z_settle = [], []
+    for seed in range(200):
+        w = 0.2 * np.random.default_rng(seed).standard_normal(t.size)  # 0.2 / sqrt(100) = 0.02 per 1-s mean
+        z_noise.append(settle_differs(t, w, 0.0, 20.0, 2.0))
+        z_settle.append(settle_differs(t, w + 0.3 * np.exp(-t / 0.7), 0.0, 20.0, 2.0))
+    assert np.mean(np.array(z_noise) > SETTLE_Z) <= 0.05, sorted(z_noise)[-12:]
+    assert 0.6 < np.median(z_noise) < 1.6  # ~ the median of the larger of two |t|: a real statistic
+    assert min(z_settle) > SETTLE_Z, min(z_settle)
+    assert settle_differs(t, w, 0.0, 4.0, 2.0) is None
+
+
 def test_a_negative_settling_time_is_refused():
     import pytest
 
@@ -94,3 +131,7 @@ def test_a_negative_settling_time_is_refused():
         PreprocessConfig(bias_up_settle_s=-1.0)
     with pytest.raises(InputError, match="foot_bias_up_settle_s"):
         api.EstimatorConfig(foot_bias_up_settle_s=-1.0)
+    with pytest.raises(InputError, match="bias_up_settle_rule"):
+        PreprocessConfig(bias_up_settle_rule="sometimes")
+    with pytest.raises(InputError, match="foot_bias_up_settle_rule"):
+        api.EstimatorConfig(foot_bias_up_settle_rule="sometimes")

@@ -137,16 +137,17 @@ def test_rolling_contact_point_beats_the_sensor_point_on_a_rolling_walk():
     s = simulate(SimConfig(seed=1, rolling_feet=True, still_s=4.0, duration_s=16.0, ideal_subject=True))
     tr = s.truth  # the simulator's contacts (heel and toe rockers included) as given contacts
     s = dataclasses.replace(s, contacts=Contacts(tr.t_s, {f: tr.contacts[f].copy() for f in ("foot_l", "foot_r")}))
-    # the feet's bias about up from the whole 4 s still run: the simulated gyro does not settle,
-    # and without GNSS the bias' noise is a heading drift common to both contact points (with the
-    # default 2 s left out: rolling 0.017 -> 0.021 m, sensor 0.102 -> 0.103 m)
-    cfg = api.EstimatorConfig(sensor_set="feet", use_given_contacts=True, foot_bias_up_settle_s=0.0).with_terms(
-        gnss_position=False, gnss_velocity=False)
+    # the default's settle rule keeps the feet's whole 4 s still run in their bias about up (a
+    # 2-s rest is too short to test the first 2 s against; the simulated gyro does not settle).
+    # Without GNSS the bias' noise is a heading drift common to both contact points; with the
+    # first 2 s always left out: rolling 0.017 -> 0.021 m
+    cfg = api.EstimatorConfig(sensor_set="feet", use_given_contacts=True).with_terms(gnss_position=False, gnss_velocity=False)
     err = {}
     for mode in ("sensor", "rolling"):
         for sigma, ov in (("constant", ["sigmas.zero_velocity_turn_m=1e-9"]), ("turning", [])):
             est = api.estimate(s, cfg.with_terms(contact_point=mode).with_overrides(ov))
             assert est.converged
+            assert sum("about up" in x and "the whole run" in x for x in est.log) == 2, [x for x in est.log if "about up" in x]
             err[mode, sigma] = max(_foot_track_rmse(est, s, f) for f in ("foot_l", "foot_r"))
     # at one constant sigma the sensor point stops a sensor that moves in the rockers
     assert err["rolling", "constant"] < 0.2 * err["sensor", "constant"], err

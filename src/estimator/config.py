@@ -468,6 +468,12 @@ class EstimatorConfig:
     #: in the first second and by 0.05 deg/s after 2 s). 2 s: the still interval's length
     #: (``max_still_s``). 0 = the whole run (docs/foot-terms.md, "Horizontal on the x-io walks")
     foot_bias_up_settle_s: float = 2.0
+    #: ``"test"``: those seconds are left out only when one of their 1-s means about up differs
+    #: from the rest of the run's mean by more than 3 of the rest's 1-s means' spread; otherwise
+    #: (and when the rest is shorter than 3 s and cannot be judged) the whole run is kept: a gyro
+    #: that does not settle keeps its full average (``preprocess.settle_differs``; x-io: both
+    #: walks settle, 3.8 / 4.8 sigma; simulated feet: at most 2.6). ``"always"``: whenever 1 s remains
+    foot_bias_up_settle_rule: str = "test"
     terms: Terms = field(default_factory=Terms)
     sigmas: Sigmas = field(default_factory=Sigmas)
     robust: Robust = field(default_factory=Robust)
@@ -485,6 +491,7 @@ class EstimatorConfig:
             raise InputError(f"window must be >= 1, got {self.window}")
         if not (0 <= self.filter_calibrate_s < float("inf")):
             raise InputError(f"filter_calibrate_s must be >= 0 s (0 = off), got {self.filter_calibrate_s}")
+        _choice("foot_bias_up_settle_rule", self.foot_bias_up_settle_rule, ("test", "always"))
         if not (0 <= self.foot_bias_up_settle_s < float("inf")):
             raise InputError(f"foot_bias_up_settle_s must be >= 0 s (0 = the whole run), got {self.foot_bias_up_settle_s}")
         if not (self.imu_max_gap_s > 0):

@@ -176,6 +176,7 @@ def preprocess_config(cfg: EstimatorConfig, sensor_segments: dict[str, str]):
         stance=cfg.stance,
         bias_up_from_run="feet" if cfg.foot_bias_up_from_run else "none",
         bias_up_settle_s=cfg.foot_bias_up_settle_s,
+        bias_up_settle_rule=cfg.foot_bias_up_settle_rule,
         stance_samples=cfg.terms.stance_samples != "off",
     )
 

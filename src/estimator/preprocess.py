@@ -109,6 +109,13 @@ class PreprocessConfig:
         after the recording starts or the foot is put down; default 2 s, the still interval's
         length; x-io short_walk / long_walk 0.047 / 0.071 -> 0.033 / 0.064 m horizontally,
         docs/foot-terms.md); 0: the whole run.
+    bias_up_settle_rule: ``"test"`` (default): the first ``bias_up_settle_s`` are left out only
+        when they differ from the rest of the run beyond its noise (``settle_differs``: one of
+        their 1-s means about up lies more than ``SETTLE_Z`` = 3 of the rest's 1-s means' spread
+        from the rest's mean); otherwise, and when the rest holds fewer than
+        ``SETTLE_MIN_BLOCKS`` = 3 whole 1-s means to judge by, the whole run is kept (a gyro that
+        does not settle keeps its full average). ``"always"``: left out whenever ``min_still_s``
+        remain (the rule before).
     max_gap_factor: a gap between IMU samples longer than this many median sample periods
         is reported in the log (the increments interpolate across it) and flagged.
     max_gap_s: a longer gap (a dropout, not a few lost packets) inside the processed span is
@@ -141,6 +148,7 @@ class PreprocessConfig:
     bias_still_s: float | None = None
     bias_up_from_run: str = "feet"
     bias_up_settle_s: float = STILL_MAX_DURATION_S
+    bias_up_settle_rule: str = "test"
     max_gap_factor: float = 5.0
     max_gap_s: float = 0.1
     contact_min_speed_mps: float = 1.0
@@ -160,7 +168,7 @@ class PreprocessConfig:
         if self.max_still_s < self.min_still_s:
             raise InputError(f"max_still_s {self.max_still_s} < min_still_s {self.min_still_s}", field="preprocess.max_still_s")
         choices = {"interpolation": ("cubic", "linear"), "gnss_rule": ("next", "exact"), "mount_heading": ("mean", "pelvis"),
-                   "bias_up_from_run": ("feet", "all", "none")}
+                   "bias_up_from_run": ("feet", "all", "none"), "bias_up_settle_rule": ("test", "always")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise InputError(f"must be one of {allowed}, got {getattr(self, name)!r}", field=f"preprocess.{name}")
@@ -299,26 +307,83 @@ def _note(log: list[str], msg: str, warn: bool = False) -> None:
         warnings.warn(msg, PreprocessWarning, stacklevel=3)
 
 
+#: the settle test's block length (s), threshold (in the rest's spreads) and the fewest whole
+#: blocks the rest must hold to estimate its spread (``PreprocessConfig.bias_up_settle_rule``)
+SETTLE_BLOCK_S = 1.0
+SETTLE_Z = 3.0
+SETTLE_MIN_BLOCKS = 3
+
+
+def settle_differs(t: np.ndarray, w: np.ndarray, a: float, b: float, settle_s: float) -> float | None:
+    """How far the still run [a, b]'s first ``settle_s`` lie from the rest of it, in the rest's
+    noise: the rate ``w`` (any unit, at the sample times ``t``, s) averaged over blocks of
+    ``SETTLE_BLOCK_S`` (the first ``settle_s`` in ``max(1, round(settle_s / SETTLE_BLOCK_S))``
+    equal blocks, the rest in whole blocks from ``a + settle_s``, its remainder at the end
+    dropped); each early block's mean against the rest's, a two-sample test with the rest's
+    blocks' spread s_r (n_r of them): z_i = |m_i - mean_r| / (s_r sqrt(1 + 1 / n_r)). Returns
+    the largest z_i, or None when the rest has fewer than ``SETTLE_MIN_BLOCKS`` blocks (or a
+    block has no sample) and cannot be judged. A gyro with white noise only gives z_i ~ |N(0, 1)|
+    (simulated feet, seeds 0-9: at most 2.6); x-io short_walk / long_walk 3.8 / 4.8 (their first
+    second -0.21 / +0.11 deg/s against the rest's -0.05 / -0.02, spread 0.04 / 0.02)."""
+    n_s = max(1, int(round(settle_s / SETTLE_BLOCK_S)))
+    edges_s = a + settle_s * np.arange(n_s + 1) / n_s
+    n_r = int(np.floor((b - a - settle_s) / SETTLE_BLOCK_S + 1e-9))
+    if n_r < SETTLE_MIN_BLOCKS:
+        return None
+    edges_r = a + settle_s + SETTLE_BLOCK_S * np.arange(n_r + 1)
+
+    def means(edges: np.ndarray) -> np.ndarray | None:
+        out = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (t >= lo) & (t < hi)
+            if not np.any(sel):
+                return None
+            out.append(float(np.mean(w[sel])))
+        return np.array(out)
+
+    early, rest = means(edges_s), means(edges_r)
+    if early is None or rest is None:
+        return None
+    s_r = float(np.std(rest, ddof=1))
+    if not s_r > 0:
+        return None
+    return float(np.max(np.abs(early - rest.mean())) / (s_r * np.sqrt(1.0 + 1.0 / n_r)))
+
+
 def _bias_up_from_run(bw: np.ndarray, n: str, s, m: np.ndarray, t: np.ndarray, cfg: PreprocessConfig, offset_s: float,
                       t_from_s: float, log: list[str]) -> np.ndarray:
     """The gyro-bias linearisation point ``bw`` (rad/s, sensor frame) with its component about
     "up" (the mean specific force of the still interval ``m``) replaced by the mean over the
     sensor's own whole first still run (``PreprocessConfig.bias_up_from_run``); unchanged when
     the sensor has no still run of ``min_still_s``. The run's first ``bias_up_settle_s`` are left
-    out when at least ``min_still_s`` remain."""
+    out when at least ``min_still_s`` remain and ``bias_up_settle_rule`` says so (``"test"``:
+    ``settle_differs`` beyond ``SETTLE_Z``; a rest too short to test keeps the whole run)."""
     try:
         a, b = find_still_interval({n: s}, cfg.min_still_s, cfg.still, {n: offset_s}, None, t_from_s=t_from_s,
                                    margin_s=cfg.still_margin_s)
     except InputError:
         return bw
-    if cfg.bias_up_settle_s > 0 and b - a - cfg.bias_up_settle_s >= cfg.min_still_s:
-        a += cfg.bias_up_settle_s
-    run = (t >= a) & (t <= b)
     up = np.mean(np.asarray(s.acc_S, float)[m], axis=0)
     up /= np.linalg.norm(up)
-    w_up = float(np.mean(np.asarray(s.gyr_S, float)[run], axis=0) @ up)
+    w = np.asarray(s.gyr_S, float) @ up
+    why = ""
+    if cfg.bias_up_settle_s > 0 and b - a - cfg.bias_up_settle_s >= cfg.min_still_s:
+        if cfg.bias_up_settle_rule == "always":
+            a += cfg.bias_up_settle_s
+            why = f"; its first {cfg.bias_up_settle_s:g} s left out"
+        else:
+            z = settle_differs(t, w, a, b, cfg.bias_up_settle_s)
+            if z is None:
+                why = f"; the whole run (too short a rest after its first {cfg.bias_up_settle_s:g} s to test them)"
+            elif z > SETTLE_Z:
+                a += cfg.bias_up_settle_s
+                why = f"; its first {cfg.bias_up_settle_s:g} s left out (they differ from the rest by {z:.1f} sigma)"
+            else:
+                why = f"; the whole run (its first {cfg.bias_up_settle_s:g} s within {z:.1f} sigma of the rest)"
+    run = (t >= a) & (t <= b)
+    w_up = float(np.mean(w[run]))
     _note(log, f"gyro bias {n}: about up {np.rad2deg(w_up):+.3f} deg/s, the still run [{a:.3f}, {b:.3f}] s "
-          f"(the still interval: {np.rad2deg(bw @ up):+.3f})")
+          f"(the still interval: {np.rad2deg(bw @ up):+.3f}){why}")
     return bw + (w_up - bw @ up) * up
 
 
