@@ -143,3 +143,24 @@ def test_the_gyro_settling_left_out_of_the_foot_bias_about_up_closes_both_loops_
         f = loop_closure_fits(est_old.t_s, p, np.zeros(len(p)), est_old.t_s[[0, -1]])
         assert f["heading_left_m"] < 0.4 * f["C_m"], f
         assert f["heading_rate_dps"] > 0.02, f  # measured +0.037 deg/s: our bias about up too low
+
+
+@pytest.mark.parametrize("name", ["short_walk", "long_walk"])
+def test_the_settle_test_finds_the_x_io_gyro_settling(name):
+    """The settle rule's test (``foot_bias_up_settle_rule = "test"``, the default) leaves the
+    still run's first 2 s out on both walks: their first 1-s mean about up differs from the
+    rest's by 3.8 (short) / 4.8 (long) of the rest's spread (measured), so the loops keep the
+    settled bias (short_walk -0.052, long_walk -0.004 deg/s about up) and their figures."""
+    import re
+
+    from gnssmocap.estimator.preprocess import SETTLE_Z, PreprocessConfig, preprocess
+
+    stream = import_imu(WALK.with_name(f"{name}.csv"), "foot_r").stream
+    s = Session(imus={"foot_r": stream}, subject=Subject(height_m=1.80))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        test, always = preprocess(s, PreprocessConfig()), preprocess(s, PreprocessConfig(bias_up_settle_rule="always"))
+    line = next(x for x in test.log if "gyro bias foot_r: about up" in x)
+    m = re.search(r"left out \(they differ from the rest by ([0-9.]+) sigma\)", line)
+    assert m and float(m.group(1)) > SETTLE_Z + 0.5, line
+    np.testing.assert_array_equal(test.increments["foot_r"].bw_lin, always.increments["foot_r"].bw_lin)
