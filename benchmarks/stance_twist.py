@@ -56,8 +56,8 @@ STILL_S = 2.0  # a stance run longer than this is a still run (standing), not a 
 
 
 def _yaw(R: np.ndarray) -> np.ndarray:
-    """Heading (rad) of the sensor's x axis projected on the horizontal... of a level foot: the
-    rotation about the vertical, from sensor-to-world R (n, 3, 3)."""
+    """The rotation about the world's vertical (rad) of sensor-to-world R (n, 3, 3), as
+    ``xio_strides._yaw_change`` from the identity: the heading of a near-level foot."""
     return np.arctan2(R[:, 1, 0] - R[:, 0, 1], R[:, 0, 0] + R[:, 1, 1])
 
 
