@@ -17,8 +17,8 @@ plus the foot's true twist. This script measures it per stance, with three sourc
 Stances are our detector's sample runs (``detect_stance_samples``, the default configuration);
 a stance's quiet samples are those whose gyro norm is below ``--quiet-radps`` (default 0.2 rad/s;
 a stance with fewer than 10 quiet samples is dropped). A stance is *turning* when gaitmap's
-heading changes by more than 30 deg between the previous and the next stance (the walker turns
-across it), *straight* otherwise. Per stance: the mean rate about up over its quiet samples
+heading (ours without gaitmap) changes by more than 30 deg between the previous and the next
+stance (the walker turns across it), *straight* otherwise. Per stance: the mean rate about up over its quiet samples
 (deg/s), its standard error from the samples' scatter, and the twist about up integrated over the
 whole stance run (deg). Summaries over the straight stances: median, 20 % trimmed mean, and their
 spread (the sigma a per-stance residual would need), against the still runs' means (the prior's
@@ -91,10 +91,12 @@ def _prior_up(log: list[str], sensor: str) -> float | None:
     return None
 
 
-def stance_rates(stream, up_ours: np.ndarray | None, R_gm: np.ndarray | None, quiet_radps: float) -> list[dict]:
+def stance_rates(stream, up_ours: np.ndarray | None, R_gm: np.ndarray | None, quiet_radps: float,
+                 yaw_ours: np.ndarray | None = None) -> list[dict]:
     """Per detected stance: the mean rate about up over its quiet samples with each up source
-    (deg/s), its standard error, the integrated twist over the whole run (deg), and gaitmap's
-    heading at the stance (for the straight/turning split)."""
+    (deg/s), its standard error, the integrated twist over the whole run (deg), and the heading
+    at the stance for the straight/turning split (gaitmap's; ours, ``yaw_ours`` at the samples,
+    without gaitmap)."""
     t, gyr, acc = stream.t_s, np.asarray(stream.gyr_S, float), np.asarray(stream.acc_S, float)
     flags = detect_stance_samples(stream)
     a_idx, b_idx = true_runs(flags)
@@ -119,9 +121,11 @@ def stance_rates(stream, up_ours: np.ndarray | None, R_gm: np.ndarray | None, qu
         dt = np.gradient(t[idx]) if idx.size > 1 else np.zeros(1)
         row["twist_run_deg"] = float(np.rad2deg(np.sum(np.einsum("ij,ij->i", gyr[idx], u_run) * dt)))
         if R_gm is not None:
-            row["yaw_gm"] = float(_yaw(R_gm[q])[q.size // 2])
+            row["yaw"] = float(_yaw(R_gm[q])[q.size // 2])
+        elif yaw_ours is not None:
+            row["yaw"] = float(yaw_ours[q[q.size // 2]])
         out.append(row)
-    yaw = np.unwrap([r.get("yaw_gm", np.nan) for r in out])
+    yaw = np.unwrap([r.get("yaw", np.nan) for r in out])
     for i, r in enumerate(out):
         lo, hi = max(i - 1, 0), min(i + 1, len(out) - 1)
         r["turning"] = bool(np.isfinite(yaw[i]) and abs(np.rad2deg(yaw[hi] - yaw[lo])) > TURN_DEG)
@@ -147,7 +151,9 @@ def summary(rows: list[dict], source: str, turning: bool) -> dict:
             "noise_se_median": float(np.median([r[f"se_{source}_dps"] for r in rows if r["turning"] == turning and not r["still"]]))}
 
 
-def _up_ours(est, sensor: str, t_samples: np.ndarray) -> tuple[np.ndarray, float]:
+def _up_ours(est, sensor: str, t_samples: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Our vertical in the sensor frame at the instant nearest each sample, our mean gyro bias
+    about up (deg/s), and our heading at those instants (rad)."""
     tr = est.sensors[sensor]
     R = quat_to_matrix(tr.q_L)
     k = np.clip(np.searchsorted(est.t_s, t_samples), 1, len(est.t_s) - 1)
@@ -155,7 +161,7 @@ def _up_ours(est, sensor: str, t_samples: np.ndarray) -> tuple[np.ndarray, float
     up = R[k, 2, :]
     bw = np.broadcast_to(tr.bw, tr.p_L.shape) if tr.bw is not None else np.zeros_like(tr.p_L)
     bw_up = float(np.rad2deg(np.mean(np.einsum("kij,kj->ki", R, bw)[:, 2])))
-    return up, bw_up
+    return up, bw_up, _yaw(R)[k]
 
 
 def xio(quiet: float, overrides: list[str]) -> list[dict]:
@@ -170,9 +176,9 @@ def xio(quiet: float, overrides: list[str]) -> list[dict]:
     for rec, st in streams.items():
         est = api.estimate(Session(imus={"foot_r": st}, subject=Subject(height_m=real.XIO_HEIGHT_M)),
                            api.EstimatorConfig(sensor_set="single_foot_r").with_overrides(overrides))
-        up, bw_up = _up_ours(est, "foot_r", st.t_s)
+        up, bw_up, yaw = _up_ours(est, "foot_r", st.t_s)
         R_gm = quat_to_matrix(gm[rec]["q"]) if rec in gm else None
-        rows = stance_rates(st, up, R_gm, quiet)
+        rows = stance_rates(st, up, R_gm, quiet, yaw)
         tr = est.sensors["foot_r"]
         R = quat_to_matrix(tr.q_L)
         mids = np.array([r["t_s"] for r in rows])
@@ -196,9 +202,9 @@ def ipol(quiet: float, overrides: list[str]) -> list[dict]:
         est = api.estimate(trial.session, api.EstimatorConfig(sensor_set="pelvis_feet").with_overrides(overrides))
         for f in ("foot_l", "foot_r"):
             st = trial.session.imus[f]
-            up, bw_up = _up_ours(est, f, st.t_s)
+            up, bw_up, yaw = _up_ours(est, f, st.t_s)
             R_gm = quat_to_matrix(gm[(n, f)]["q"]) if (n, f) in gm else None
-            rows = stance_rates(st, up, R_gm, quiet)
+            rows = stance_rates(st, up, R_gm, quiet, yaw)
             res.append({"rec": n, "sensor": f, "rows": rows, "prior_up_dps": _prior_up(est.log, f), "est_up_dps": bw_up,
                         "loop_up_dps": None, "summ": {f"{s}_{'turn' if tu else 'straight'}": summary(rows, s, tu)
                                                       for s in ("ours", "gaitmap", "acc") for tu in (False, True)}})
