@@ -100,6 +100,11 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     "stance samples on, stance-height prior off": ['terms.stance_samples="penalty"', 'terms.stance_height="off"'],
     # the most zero velocity on a rolling foot: both of the above (every 10-1 stance gets one)
     "rolling-foot detector and stance samples on": ["stance.rolling_gyr_radps=1.0", 'terms.stance_samples="penalty"'],
+    # the per-stride rule: every stance between two swings gets an update, the weaker one of
+    # ``sigmas.stride_zero_velocity_sigma`` where the detector found no still moment
+    "every stance (per-stride rule) on": ["stance.every_stance=true"],
+    "every stance on, stride lever 0.1 m": ["stance.every_stance=true", "sigmas.zero_velocity_stride_turn_m=0.1"],
+    "every stance on, stride lever 0.4 m": ["stance.every_stance=true", "sigmas.zero_velocity_stride_turn_m=0.4"],
 }
 
 

@@ -54,7 +54,13 @@ from gnssmocap.estimator.increments import (
     stream_offset_s,
     suit_time_span,
 )
-from gnssmocap.estimator.stance import StanceConfig, detect_stance, detect_stance_samples, samples_to_instants, true_runs
+from gnssmocap.estimator.stance import (
+    StanceConfig,
+    detect_stance_instants,
+    detect_stance_samples,
+    samples_to_instants,
+    true_runs,
+)
 from gnssmocap.io.session import Reference, SensorMount, Session
 from gnssmocap.models.body import FEET, BodyDimensions
 from gnssmocap.models.rotations import quat_conj, quat_mul, quat_normalize
@@ -243,6 +249,10 @@ class Preprocessed:
     #: {foot sensor: StanceSampleMeans}: the velocity increments from each instant to the stance
     #: samples of its interval (per-sample flags: ``stance.sample_min_stance_s``)
     stance_samples: dict[str, StanceSampleMeans] = field(default_factory=dict)
+    #: {foot sensor: (K+1,) bool} the stance instants the per-stride rule added
+    #: (``stance.every_stance``; their zero velocity takes ``sigmas.stride_zero_velocity_sigma``);
+    #: a foot absent: none
+    stance_stride: dict[str, np.ndarray] = field(default_factory=dict)
     mounts_source: str = "given"
     config: PreprocessConfig | None = None
     #: {foot sensor: instants} the stance-height pairs' stances when given (a window of the
@@ -490,6 +500,7 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
     stance_source: dict[str, str] = {}
     sample_flags: dict[str, np.ndarray] = {}
     stance_samples: dict[str, StanceSampleMeans] = {}
+    stance_stride: dict[str, np.ndarray] = {}
     contacts = session.contacts if cfg.use_given_contacts else None
     for n, s in streams.items():
         if s.segment not in FEET:
@@ -505,16 +516,21 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
                             len(given_flags) - 1)
                 sample_flags[n] = given_flags[j]
         else:
-            stance[n] = detect_stance(s, t_s, cfg.stance, offsets[n])
+            stance[n], added = detect_stance_instants(s, t_s, cfg.stance, offsets[n])
+            if added.any():
+                stance_stride[n] = added
             stance_source[n] = "detected"
             if cfg.stance_samples:
                 sample_flags[n] = detect_stance_samples(s, cfg.stance, cfg.stance.sample_min_stance_s)
-        _note(log, f"stance {n}: {stance_source[n]}, {int(stance[n].sum())} of {len(t_s)} instants")
+        _note(log, f"stance {n}: {stance_source[n]}, {int(stance[n].sum())} of {len(t_s)} instants"
+              + (f" ({int(stance_stride[n].sum())} added by the per-stride rule)" if n in stance_stride else ""))
     if gnss is not None and stance:
         reach = cfg.contact_reach_legs * BodyDimensions.from_height(
             session.subject.height_m, session.subject.segment_lengths_m or None).leg_length_m
         for n in stance:
             stance[n], dropped = gnss_contradicted_stances(t_s, stance[n], gnss, reach, cfg.contact_min_speed_mps)
+            if n in stance_stride:
+                stance_stride[n] = stance_stride[n] & stance[n]
             for a, b, v in dropped:
                 _note(log, f"stance {n}: [{a:.2f}, {b:.2f}] s switched off: GNSS says the body moved at {v:.2f} m/s, "
                            f"{v * (b - a):.2f} m in it (a resting foot allows {reach:.2f} m)")
@@ -553,6 +569,7 @@ def preprocess(session: Session, cfg: PreprocessConfig | None = None) -> Preproc
         antenna_lever_arm_B_m=lever,
         stance_source=stance_source,
         stance_samples=stance_samples,
+        stance_stride=stance_stride,
         mounts_source=mounts_source,
         config=cfg,
         imu_gaps=imu_gaps,

@@ -26,7 +26,7 @@ from gnssmocap.estimator.layout import Layout, ParamLayout
 from gnssmocap.models import residuals as R
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.models.frames import GRAVITY_L
-from gnssmocap.models.sigmas import stance_samples_sigma, zero_velocity_sigma
+from gnssmocap.models.sigmas import stance_samples_sigma, stride_zero_velocity_sigma, zero_velocity_sigma
 from gnssmocap.estimator.spec import (  # noqa: F401 (re-exported: callers import them from here)
     JointSpec,
     ProblemSpec,
@@ -60,6 +60,20 @@ from gnssmocap.estimator.stage_functions import (  # noqa: F401
     gnss_velocity_sigma_factor,
     gnss_white_sigmas,
 )
+
+
+def _contact_sigma(sig, pre, sensor: str, ks: np.ndarray) -> np.ndarray:
+    """(len(ks),) sigma (m/s) of a foot's zero velocity at instants ``ks``: ``zero_velocity_sigma``
+    at its measured rate, and ``stride_zero_velocity_sigma`` at the instants the per-stride rule
+    added (``Preprocessed.stance_stride``)."""
+    inc = pre.increments[sensor]
+    w = inc.omega_S[ks] - inc.bw_lin
+    out = zero_velocity_sigma(sig, w)
+    added = getattr(pre, "stance_stride", {}).get(sensor)
+    if added is not None:
+        m = np.asarray(added, bool)[ks]
+        out[m] = stride_zero_velocity_sigma(sig, w[m])
+    return out
 
 
 class Problem:
@@ -443,8 +457,7 @@ class Problem:
             for s in sp.feet:
                 st = pre.stance.get(s)
                 flag = np.zeros(n) if st is None else st[ks].astype(float)
-                inc = pre.increments[s]
-                cols = [zero_velocity_sigma(sig, inc.omega_S[ks] - inc.bw_lin), flag]
+                cols = [_contact_sigma(sig, pre, s, ks), flag]
                 if sp.contacts_loss != "none":
                     cols.append(np.full(n, cfg.robust.scale))
                 rows.append(np.column_stack(cols))
@@ -459,7 +472,7 @@ class Problem:
                 row = np.r_[m.q_BS, m.r_B_m, soles["heel"], soles[sp.terms.forefoot_pivot], R.CONTACT_SWITCH_PITCH]
                 inc = pre.increments[s]
                 cols = [inc.omega_S[ks], np.broadcast_to(row, (n, len(row))),
-                        zero_velocity_sigma(sig, inc.omega_S[ks] - inc.bw_lin)[:, None], flag]
+                        _contact_sigma(sig, pre, s, ks)[:, None], flag]
                 if sp.contacts_loss != "none":
                     cols.append(np.full(n, cfg.robust.scale))
                 rows.append(np.column_stack(cols))

@@ -140,8 +140,33 @@ class StanceConfig:
     #: instants only). Default 0: a 1-5-sample pass of a fast walker's rolling stance counts
     #: (the gait-context test still drops a run with no swing beside it).
     sample_min_stance_s: float = 0.0
+    #: the per-stride rule (``every_stance_instants``): between two swings of a foot there is
+    #: one stance; where the detector flags no instant in it, the instant of it whose
+    #: window-RMS angular rate (``window_s``) is smallest becomes a zero-velocity update too,
+    #: with the weaker sigma of ``sigmas.stride_zero_velocity_sigma``. Off by default.
+    every_stance: bool = False
+    #: a swing of the rule: a run of angular rate above ``swing_gyr_radps`` (its dips below the
+    #: limit shorter than ``every_stance_swing_merge_s`` merged: a swinging foot's rate passes
+    #: through a minimum where its rotation reverses) lasting at least ``every_stance_swing_min_s``
+    every_stance_swing_merge_s: float = 0.1
+    every_stance_swing_min_s: float = 0.15
+    #: the rule's stance: the time between two swings, at most this long (s; longer is standing,
+    #: or no gait at all: left to the detector)
+    every_stance_max_s: float = 1.5
+    #: the rule takes no instant whose window-RMS rate exceeds this (rad/s): a foot turning faster
+    #: is not on the ground (real walks' stances: <= 0.9 rad/s at their quietest)
+    every_stance_max_gyr_radps: float = 1.5
+    #: nor an instant followed within ``every_stance_impact_s`` by a heel strike's jolt, a window-RMS
+    #: specific-force deviation from g above ``every_stance_impact_mps2``: a foot in terminal swing
+    #: turns as slowly as a rolling stance (Voisard et al. 1-1 and 2-1: 0.4-1.2 rad/s within 0.05 s
+    #: of the annotated heel strike) but has its impact (9-15 m/s^2) ahead of it, a foot on the
+    #: ground behind it (10-1's chosen instants: < 6 m/s^2 within 0.15 s after them)
+    every_stance_impact_mps2: float = 6.0
+    every_stance_impact_s: float = 0.15
 
     def __post_init__(self) -> None:
+        if not isinstance(self.every_stance, bool):
+            raise InputError(f"must be true or false, got {self.every_stance!r}", field="stance.every_stance")
         for name in ("consistency_acc_mps2",):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and not np.isnan(v)):
@@ -151,7 +176,9 @@ class StanceConfig:
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"must be a positive number, got {v!r}", field=f"stance.{name}")
         for name in ("min_stance_s", "erode_s", "consistency_window_s", "consistency_min_run_s", "swing_gyr_radps",
-                     "swing_window_s", "rolling_gyr_radps", "rolling_acc_mps2", "sample_min_stance_s"):
+                     "swing_window_s", "rolling_gyr_radps", "rolling_acc_mps2", "sample_min_stance_s",
+                     "every_stance_swing_merge_s", "every_stance_swing_min_s", "every_stance_max_s",
+                     "every_stance_max_gyr_radps", "every_stance_impact_mps2", "every_stance_impact_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"must be a non-negative number, got {v!r}", field=f"stance.{name}")
@@ -418,6 +445,72 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, mi
     return still
 
 
+def swing_runs(t_s: np.ndarray, gyr_S: np.ndarray, cfg: StanceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end (exclusive) sample indices of the swings of the per-stride rule: runs of
+    angular rate above ``cfg.swing_gyr_radps``, merged across dips shorter than
+    ``cfg.every_stance_swing_merge_s``, kept when at least ``cfg.every_stance_swing_min_s`` long."""
+    t = np.asarray(t_s, float)
+    fast = np.linalg.norm(np.asarray(gyr_S, float), axis=1) > cfg.swing_gyr_radps
+    a, b = true_runs(fast)
+    if len(a) == 0:
+        return a, b
+    keep = np.r_[True, t[a[1:]] - t[b[:-1] - 1] >= cfg.every_stance_swing_merge_s]  # a run that starts a swing
+    starts = a[keep]
+    ends = np.r_[b[np.flatnonzero(keep)[1:] - 1], b[-1]]
+    long = t[ends - 1] - t[starts] + 1e-12 >= cfg.every_stance_swing_min_s
+    return starts[long], ends[long]
+
+
+def every_stance_instants(t_s: np.ndarray, acc_S: np.ndarray, gyr_S: np.ndarray, flags_k: np.ndarray,
+                          t_proc: np.ndarray, cfg: StanceConfig, rate_hz: float, gravity_mps2: float) -> np.ndarray:
+    """(K+1,) bool: the instants the per-stride rule adds (``StanceConfig.every_stance``).
+
+    Gait alternates stance and swing, so between the end of one swing and the start of the next
+    (``swing_runs``, at most ``cfg.every_stance_max_s`` apart) the foot is on the ground once.
+    Where none of the instants ``t_proc`` strictly between them is flagged (``flags_k``), the one
+    whose angular rate, RMS over the detector's window (``window_s``) centred on the sample
+    nearest it, is smallest is added. Candidates are only instants turning at most
+    ``cfg.every_stance_max_gyr_radps`` and with no heel-strike jolt ahead of them: the window-RMS
+    deviation of the specific force from ``gravity_mps2`` along its mean direction (SHOE's
+    accelerometer term) stays below ``cfg.every_stance_impact_mps2`` over the samples up to
+    ``cfg.every_stance_impact_s`` after the instant (a foot in terminal swing turns as slowly as
+    a rolling stance). ``t_s`` on the clock of ``t_proc``. A fast walker's foot rolls through its
+    stance without a still moment (Voisard et al. trial 10-1: 0.46-0.55 rad/s at the quietest
+    0.05 s); the update it gets has the weaker sigma of ``sigmas.stride_zero_velocity_sigma``."""
+    t = np.asarray(t_s, float)
+    tk = np.asarray(t_proc, float)
+    flags = np.asarray(flags_k, bool)
+    added = np.zeros(len(tk), bool)
+    starts, ends = swing_runs(t, gyr_S, cfg)
+    if len(starts) < 2:
+        return added
+    W = cfg.window_samples(rate_hz)
+    gyr = np.asarray(gyr_S, float)
+    acc = np.asarray(acc_S, float)
+    g = float(gravity_mps2)
+    w_rms = np.sqrt(_moving_sum(np.sum(gyr * gyr, axis=1), W) / W)
+    S_a = _moving_sum(acc, W)
+    a_rms = np.sqrt(np.maximum(_moving_sum(np.sum(acc * acc, axis=1), W) - 2.0 * g * np.linalg.norm(S_a, axis=1)
+                               + W * g * g, 0.0) / W)
+    near = np.clip(np.searchsorted(t, tk), 0, len(t) - 1)
+    prev = np.clip(near - 1, 0, len(t) - 1)
+    near = np.where(np.abs(t[prev] - tk) < np.abs(t[near] - tk), prev, near)
+    lo_i = np.searchsorted(t, tk, side="right")
+    hi_i = np.searchsorted(t, tk + cfg.every_stance_impact_s + 1e-12, side="right")
+    for e, a in zip(ends[:-1], starts[1:]):
+        t_lo, t_hi = t[e - 1], t[a]
+        if t_hi - t_lo > cfg.every_stance_max_s:
+            continue
+        ks = np.flatnonzero((tk > t_lo) & (tk < t_hi))
+        if len(ks) == 0 or flags[ks].any():
+            continue
+        ok = [k for k in ks if w_rms[near[k]] <= cfg.every_stance_max_gyr_radps
+              and a_rms[lo_i[k]:hi_i[k]].max(initial=0.0) <= cfg.every_stance_impact_mps2]
+        if ok:
+            added[ok[int(np.argmin(w_rms[near[ok]]))]] = True
+    return added
+
+
 def samples_to_instants(t_samples: np.ndarray, flags: np.ndarray, t_proc: np.ndarray) -> np.ndarray:
     """Per-sample flags -> per-instant flags: True at t_k iff the samples bracketing t_k are True.
 
@@ -441,8 +534,25 @@ def detect_stance(
     both stationary (``samples_to_instants``). ``t_offset_s`` maps the stream's clock onto the
     session clock.
     """
+    return detect_stance_instants(stream, t_proc, cfg, t_offset_s)[0]
+
+
+def detect_stance_instants(stream: ImuStream, t_proc: np.ndarray, cfg: StanceConfig | None = None,
+                           t_offset_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(flags, added)``, each (K+1,) bool: ``detect_stance``'s flags, and which of them the
+    per-stride rule added (``StanceConfig.every_stance``; all False when it is off)."""
+    cfg = cfg or StanceConfig()
     still = detect_stance_samples(stream, cfg)
-    return samples_to_instants(np.asarray(stream.t_s, float) + t_offset_s, still, t_proc)
+    t = np.asarray(stream.t_s, float) + t_offset_s
+    flags = samples_to_instants(t, still, t_proc)
+    added = np.zeros(len(flags), bool)
+    if cfg.every_stance and cfg.swing_gyr_radps > 0:
+        W = cfg.window_samples(stream.rate_hz)
+        g = cfg.gravity_mps2
+        if cfg.gravity_from_rest:
+            g = rest_gravity_mps2(stream.acc_S, stream.gyr_S, W, stream.rate_hz, cfg.gravity_mps2)
+        added = every_stance_instants(t, stream.acc_S, stream.gyr_S, flags, t_proc, cfg, stream.rate_hz, g)
+    return flags | added, added
 
 
 @dataclass(frozen=True)

@@ -70,6 +70,8 @@ class StepSigmas:
     gnss_speed_floor_mps: float
     #: stance_samples sig of a still foot (``stance_samples_sigma``)
     stance_samples_mps: float = 0.02
+    #: lever of the turning part of the per-stride rule's zero velocity (``stride_zero_velocity_sigma``)
+    zero_velocity_stride_turn_m: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,14 @@ class Sigmas:
     #: zero_velocity_mps; a real foot rolling at 6-25 deg/s in stance (x-io walks) gets
     #: 0.02-0.05 m/s. Measured on the x-io walks and Xsens trials (docs/foot-terms.md).
     zero_velocity_turn_m: float = 0.1
+    #: the per-stride rule's zero velocity (``stance.every_stance``): the turning part's lever (m)
+    #: at an instant the rule added to a stance the detector found no still moment in, in place of
+    #: ``zero_velocity_turn_m``: sigma = hypot(zero_velocity_mps, |omega - b_w| * this). Such a
+    #: foot rolls through its stance (Voisard et al. 10-1: 0.3-1.1 rad/s at the chosen instants,
+    #: 0.06-0.2 m/s), so where on the sole it pivots is known less well than at a still moment:
+    #: anywhere between the heel and the ball (0.675 foot lengths apart, 0.17 m for a 0.26 m
+    #: foot), the sensor 5-10 cm above it; 0.2 m. Measured in docs/real-recordings.md.
+    zero_velocity_stride_turn_m: float = 0.2
     #: zero velocity at every stance sample (m/s), a still foot's: the mean over an interval's
     #: stance samples of the sensor's (contact point's) velocity, summarising 1-40 samples of the
     #: same foot whose errors (roll, detector edges) are correlated, so the instants' 0.02 m/s; the
@@ -268,6 +278,7 @@ class Sigmas:
             gnss_vert_floor_m=self.gnss_vert_floor_m,
             gnss_speed_floor_mps=self.gnss_speed_floor_mps,
             stance_samples_mps=self.stance_samples_mps,
+            zero_velocity_stride_turn_m=self.zero_velocity_stride_turn_m,
         )
 
     def floor_gnss(
@@ -292,6 +303,16 @@ def zero_velocity_sigma(sig: StepSigmas, omega_radps: np.ndarray) -> np.ndarray:
     the foot sensor's angular rate at the instants (rad/s, bias linearisation point removed)."""
     w = np.linalg.norm(np.atleast_2d(np.asarray(omega_radps, dtype=float)), axis=1)
     return np.hypot(sig.zero_velocity_mps, w * sig.zero_velocity_turn_m)
+
+
+def stride_zero_velocity_sigma(sig: StepSigmas, omega_radps: np.ndarray) -> np.ndarray:
+    """Per-instant sigma (m/s) of the zero velocity at an instant the per-stride rule added
+    (``stance.every_stance``): ``zero_velocity_sigma`` with the lever ``zero_velocity_stride_turn_m``,
+    hypot(zero_velocity_mps, |omega| * zero_velocity_stride_turn_m), omega (n, 3) the measured
+    angular rate there (rad/s, bias linearisation point removed): the faster the foot rolls at
+    the instant, the weaker its update."""
+    w = np.linalg.norm(np.atleast_2d(np.asarray(omega_radps, dtype=float)), axis=1)
+    return np.hypot(sig.zero_velocity_mps, w * sig.zero_velocity_stride_turn_m)
 
 
 def stance_samples_sigma(sig: StepSigmas, omega_radps: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
