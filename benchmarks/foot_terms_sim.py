@@ -36,6 +36,7 @@ VARIANTS = {
     "before the foot's still-run bias and the restored weight shift": ["foot_bias_up_from_run=false",
                                                                         "stance.swing_restores_peeled=false"],
     "stance samples on": ['terms.stance_samples="penalty"'],
+    "every stance on": ["stance.every_stance=true"],
     "forefoot pivot at the toe tip": ['terms.forefoot_pivot="toe"'],
     "foot's bias about up without its still run's first 2 s": ["foot_bias_up_settle_s=2.0"],
     "stance samples on, uncovered intervals only": ['terms.stance_samples="penalty"', 'terms.stance_samples_where="uncovered"'],

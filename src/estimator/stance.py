@@ -41,6 +41,10 @@ walks; 8.2 rad/s simulated), while a pedalling foot turns at 1-2.5 rad/s at most
 short run is therefore kept only if the foot's angular rate exceeds ``swing_gyr_radps`` within
 ``swing_window_s`` of it; short quiet moments without a swing (fidgeting while standing) lose
 their update, which costs little.
+Per-stride rule (beyond Skog et al.; ``every_stance``, off by default): gait alternates stance and
+swing, so a stance lies between two swings of a foot; where the detector flags no processing
+instant in it, its quietest instant (``every_stance_instants``) becomes a zero-velocity update
+too, with a weaker sigma (``sigmas.stride_zero_velocity_sigma``).
 ``StanceConfig`` documents the defaults; ``docs/preprocessing.md`` the measurements behind them.
 """
 
