@@ -158,7 +158,7 @@ class StanceConfig:
     #: or no gait at all: left to the detector)
     every_stance_max_s: float = 1.5
     #: the rule takes no instant whose window-RMS rate exceeds this (rad/s): a foot turning faster
-    #: is not on the ground (real walks' stances: <= 0.9 rad/s at their quietest)
+    #: is not on the ground (Voisard et al. 10-1: its stances' quietest instants <= 1.0 rad/s)
     every_stance_max_gyr_radps: float = 1.5
     #: nor an instant followed within ``every_stance_impact_s`` by a heel strike's jolt, a window-RMS
     #: specific-force deviation from g above ``every_stance_impact_mps2``: a foot in terminal swing

@@ -129,8 +129,8 @@ class Sigmas:
     #: the per-stride rule's zero velocity (``stance.every_stance``): the turning part's lever (m)
     #: at an instant the rule added to a stance the detector found no still moment in, in place of
     #: ``zero_velocity_turn_m``: sigma = hypot(zero_velocity_mps, |omega - b_w| * this). Such a
-    #: foot rolls through its stance (Voisard et al. 10-1: 0.3-1.1 rad/s at the chosen instants,
-    #: 0.06-0.2 m/s), so where on the sole it pivots is known less well than at a still moment:
+    #: foot rolls through its stance (Voisard et al. 10-1: 0.3-1.6 rad/s at the chosen instants,
+    #: 0.07-0.32 m/s), so where on the sole it pivots is known less well than at a still moment:
     #: anywhere between the heel and the ball (0.675 foot lengths apart, 0.17 m for a 0.26 m
     #: foot), the sensor 5-10 cm above it; 0.2 m. Measured in docs/real-recordings.md.
     zero_velocity_stride_turn_m: float = 0.2
