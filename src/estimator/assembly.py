@@ -24,6 +24,7 @@ stages (``hessian="gauss-newton"``, constraint curvature always exact).
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -222,6 +223,68 @@ _FOPTS = {"cse": True}
 _DERIV_CACHE: dict = {}
 _RJ_CACHE: dict = {}
 _RJ_MAP: dict = {}
+
+
+def buffered(fun: ca.Function) -> "BufferedFunction":
+    """This thread's ``BufferedFunction`` of ``fun`` (cached with the function)."""
+    key = (id(fun), threading.get_ident())
+    hit = _BUFFERS.get(key)
+    if hit is None or hit.fun is not fun:
+        hit = _BUFFERS[key] = BufferedFunction(fun)
+    return hit
+
+
+_BUFFERS: dict = {}
+
+
+class BufferedFunction:
+    """A casadi Function evaluated into preallocated numpy arrays (``Function.buffer``): no
+    DM is built for the inputs nor the outputs. On a filter window (n = 1,022) a DM call with
+    its conversions cost ~0.2 ms against ~0.02 ms for the evaluation itself, and a window's
+    solve makes ~35 of them. One per thread where functions are shared (``buffered``). ``__call__(*inputs)`` copies each input into its bound array,
+    evaluates and returns the outputs as dense arrays (column vectors flattened; an output
+    whose sparsity is not dense is scattered into its dense shape). The returned arrays are
+    this object's own and are overwritten by the next call: copy what must outlive it."""
+
+    def __init__(self, fun: ca.Function):
+        self.fun = fun
+        self._buf, self._eval = fun.buffer()
+        self._in = []
+        for i in range(fun.n_in()):
+            sp = fun.sparsity_in(i)
+            if not sp.is_dense():
+                raise ValueError(f"{fun.name()}: input {i} is not dense")
+            a = np.zeros(sp.nnz())
+            self._buf.set_arg(i, memoryview(a))
+            self._in.append(a)
+        self._out, self._dense = [], []
+        for i in range(fun.n_out()):
+            sp = fun.sparsity_out(i)
+            a = np.zeros(sp.nnz())
+            self._buf.set_res(i, memoryview(a))
+            self._out.append(a)
+            self._dense.append(None if sp.is_dense() else (sp.numel(), np.asarray(sp.find(), dtype=np.int64)))
+
+    def set(self, i: int, value) -> None:
+        """Copy ``value`` into input i (e.g. the parameter vector, once per solve)."""
+        self._in[i][:] = np.ravel(value.full() if isinstance(value, ca.DM) else value)
+
+    def __call__(self, *inputs) -> list[np.ndarray]:
+        """Evaluate with the leading inputs replaced by ``inputs`` (the others, and a None, as
+        last set)."""
+        for a, v in zip(self._in, inputs):
+            if v is not None:
+                a[:] = np.ravel(v.full() if isinstance(v, ca.DM) else v)
+        self._eval()
+        out = []
+        for a, d in zip(self._out, self._dense):
+            if d is None:
+                out.append(a)
+            else:
+                full = np.zeros(d[0])
+                full[d[1]] = a
+                out.append(full)
+        return out
 
 
 def residual_jacobian_function(stage: Stage) -> ca.Function:
@@ -527,12 +590,13 @@ class AssembledNLP:
             inst = np.asarray(inst, dtype=np.int64)
             m = len(inst)
             vi = s.var_idx[inst]
-            Z = x[vi].T
-            TH = p[s.par_idx[inst]].T if s.par_idx.shape[1] else np.zeros((0, m))
-            val, jac = self._res_jac(d, m)(Z, TH)
-            val = np.asarray(val).reshape(s.n_out, m).T
             n_z = vi.shape[1]
-            jac = np.asarray(jac).reshape(s.n_out, m, n_z).transpose(1, 0, 2) if m > 1 else np.asarray(jac).reshape(1, s.n_out, n_z)
+            # the mapped function's inputs (n_z, m) and (n_th, m) column-major, i.e. x[vi] row by
+            # row; its outputs (n_out, m) and (n_out, m n_z) column-major, into bound arrays
+            th = p[s.par_idx[inst]].ravel() if s.par_idx.shape[1] else np.zeros(0)
+            val, jac = buffered(self._res_jac(d, m))(x[vi].ravel(), th)
+            val = val.reshape(m, s.n_out).copy()
+            jac = jac.reshape(m, n_z, s.n_out).transpose(0, 2, 1).copy()
             out.append((s, vi, val, jac))
         return out
 

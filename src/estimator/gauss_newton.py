@@ -77,6 +77,7 @@ import scipy.sparse as sps
 import scipy.sparse.linalg as spla
 
 from gnssmocap.errors import InputError
+from gnssmocap.estimator.assembly import BufferedFunction as _Buffered
 
 S_MAX = 100.0
 #: ``GNSSMOCAP_GN_TRACE=1``: one line per iteration on stderr (cost, stationarity, violation,
@@ -140,11 +141,13 @@ class GaussNewtonSolver:
         self.sqp = self.step in ("sqp", "structured")
         self.callback = callback
         fo = nlp.fun_options
-        self.f_grad = fo["grad_f"]
-        self.f_jac, self.sp_J = _nz_function(f"{name}_jac", fo["jac_g"], 1)
-        self.f_hess, self.sp_H = _nz_function(f"{name}_hess", fo["hess_lag"], 0)
-        self.f_val = nlp.f_fun
-        self.g_val = nlp.g_fun
+        f_jac, self.sp_J = _nz_function(f"{name}_jac", fo["jac_g"], 1)
+        f_hess, self.sp_H = _nz_function(f"{name}_hess", fo["hess_lag"], 0)
+        # every function evaluated into bound numpy arrays (``_Buffered``); the parameter
+        # vector (input 1 of each) is copied in once per solve
+        self.f_grad, self.f_jac, self.f_hess = _Buffered(fo["grad_f"]), _Buffered(f_jac), _Buffered(f_hess)
+        self.f_val, self.g_val = _Buffered(nlp.f_fun), _Buffered(nlp.g_fun)
+        self._buffered = (self.f_grad, self.f_jac, self.f_hess, self.f_val, self.g_val)
         n, m = nlp.n_x, nlp.n_g
         self.n, self.m = n, m
         self._Jrow = np.asarray(self.sp_J.row(), dtype=np.int64)
@@ -155,6 +158,12 @@ class GaussNewtonSolver:
         colJ = np.repeat(np.arange(n), np.diff(cJ))
         self._lam0 = np.zeros(m)
         self._d_w_start = 0.0
+        #: the real-time iteration (the filter's ``filter_iterations`` = an integer; Diehl et
+        #: al.): at most this many steps per solve, the regularisation carried from the last
+        #: step of the previous solve (no trial below it: a raise only when the factorization
+        #: fails), no refactorization for a short line-search step; None: iterate to tolerance
+        self.real_time: int | None = None
+        self._d_w_carry = 0.0
         self._skkt = None
         self.structure_note = ""
         self._t_factor = self._t_solve = self._c_factor = self._c_solve = 0.0
@@ -423,9 +432,8 @@ class GaussNewtonSolver:
 
     def _merit(self, x, p, mu) -> tuple[float, float, float, np.ndarray]:
         """phi = f + mu ||g - lbg||_1 at x, f, the l1 violation and g - lbg (``p`` a DM)."""
-        xd = ca.DM(x)
-        f = float(self.f_val(xd, p))
-        g = np.asarray(self.g_val(xd, p)).ravel() - self.nlp.lbg
+        f = float(self.f_val(x)[0][0])
+        g = self.g_val(x)[0] - self.nlp.lbg
         viol1 = float(np.sum(np.abs(g)))
         return f + mu * viol1, f, viol1, g
 
@@ -440,15 +448,19 @@ class GaussNewtonSolver:
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
-        # the parameters as a DM once: converting the numpy vector (~600 k entries on the 80 s
-        # walk) at every call cost 0.3 s, ten times the evaluation itself
-        p = ca.DM(np.asarray(p, dtype=float))
+        # the parameters copied into every function's input once: converting the numpy vector
+        # (~600 k entries on the 80 s walk) at every call cost 0.3 s, ten times the evaluation
+        for fb in self._buffered:
+            fb.set(1, np.asarray(p, dtype=float))
         rhs_g = self.nlp.lbg  # equality: g(x) = lbg = ubg
         mu = 1.0
         delta = 0.0
         # the SQP step's last regularisation; a repeated solve of this problem (the filter's next
         # window, a warm-started re-solve) starts from what the last solve's first step needed
-        d_w_last = self._d_w_start
+        rt = self.real_time
+        d_w_last = self._d_w_start if rt is None else self._d_w_carry
+        max_iter = opt.max_iter if rt is None else min(int(rt), opt.max_iter)
+        retries = SQP_RETRIES if rt is None else 0
         first_iteration = True
         n_acc = 0
         acceptable_iter = int(opt.ipopt.get("acceptable_iter", 15))
@@ -462,13 +474,12 @@ class GaussNewtonSolver:
         show = self.callback is not None and getattr(self.callback, "show", True)
         while True:
             ta = time.perf_counter()
-            xd = ca.DM(x)
-            f, grad = self.f_grad(xd, p)
-            f = float(f)
-            grad = np.asarray(grad).ravel()
-            g, j_nz = self.f_jac(xd, p)
-            g = np.asarray(g).ravel() - rhs_g
-            j_nz = np.asarray(j_nz).ravel()
+            f, grad = self.f_grad(x)
+            f = float(f[0])
+            grad = grad.copy()
+            g, j_nz = self.f_jac(x)
+            g = g - rhs_g
+            j_nz = j_nz.copy()
             t_fun += time.perf_counter() - ta
             Jm = sps.csc_matrix((j_nz, self._Jrow, self._Jcolind), shape=(m, n))
             dual = grad + Jm.T @ lam
@@ -491,7 +502,7 @@ class GaussNewtonSolver:
             if acceptable_iter and n_acc >= acceptable_iter:
                 status = "Solved_To_Acceptable_Level"
                 break
-            if it >= opt.max_iter:
+            if it >= max_iter:
                 status = "Maximum_Iterations_Exceeded"
                 break
             if deadline is not None and time.perf_counter() > deadline:
@@ -501,7 +512,7 @@ class GaussNewtonSolver:
             # the Hessian of the Lagrangian as assembled (the SQP step: exact by default, with the
             # constraints' curvature lambda^T grad^2 g at the current multipliers; the
             # Gauss-Newton step: the cost's J^T J, the constraints linearised)
-            h_nz = np.asarray(self.f_hess(xd, p, 1.0, ca.DM(lam if self.sqp else self._lam0))).ravel()
+            h_nz = self.f_hess(x, None, 1.0, lam if self.sqp else self._lam0)[0].copy()
             t_fun += time.perf_counter() - ta
             rhs = -np.concatenate([grad, g])
             g1 = float(np.sum(np.abs(g)))
@@ -513,9 +524,13 @@ class GaussNewtonSolver:
                 # until the inertia is right; and raised tenfold when the line search had to cut
                 # the step below STEP_RETRY (the model trusted too far: a Levenberg-Marquardt-like
                 # damping of the Newton step, bounded by SQP_RETRIES refactorizations)
-                d_w = d_w_last / 10.0 if d_w_last / 10.0 >= DELTA_W_ZERO else 0.0
-                first_raise = DELTA_W0 if d_w_last == 0.0 else max(DELTA_W_MIN, KAPPA_MINUS * d_w_last)
-                for retry in range(SQP_RETRIES + 1):
+                if rt is None:
+                    d_w = d_w_last / 10.0 if d_w_last / 10.0 >= DELTA_W_ZERO else 0.0
+                    first_raise = DELTA_W0 if d_w_last == 0.0 else max(DELTA_W_MIN, KAPPA_MINUS * d_w_last)
+                else:  # the real-time iteration: the last step's regularisation, raised only on failure
+                    d_w = d_w_last
+                    first_raise = DELTA_W0
+                for retry in range(retries + 1):
                     kappa = KAPPA_PLUS_FIRST if d_w_last == 0.0 else KAPPA_PLUS
                     sol, kkt, d_w, k = self._sqp_step(h_nz, j_nz, rhs, d_w, first_raise, kappa)
                     n_fact += k
@@ -542,9 +557,10 @@ class GaussNewtonSolver:
                         break
                     if abs(d_phi) <= 1e-14 * max(abs(f), 1.0):
                         break  # a decrease at the level of rounding: damping cannot help
-                    if retry < SQP_RETRIES:
+                    if retry < retries:
                         first_raise = d_w = max(DELTA_W0, 10.0 * d_w)
                 d_w_last = d_w
+                self._d_w_carry = d_w
                 if first_iteration:
                     self._d_w_start, first_iteration = d_w, False
             else:

@@ -200,6 +200,19 @@ class StructuredKKT:
         pos_o = (nb + rr - cc)[None, :] + (kd + 1) * (kk[: max(N - 1, 0)] + cc[None, :])
         self._band_pos = np.concatenate([pos_d.ravel(), pos_o.ravel()]).astype(np.int64)
         self._band = np.zeros((kd + 1) * n_t)
+        # the same positions as strided views of the flat band (no index arrays): L[i, j] is at
+        # i + kd j, so block k's diagonal block is the (nb, nb) view with strides (1, kd) from
+        # k nb (kd + 1) and its subdiagonal block the same from k nb (kd + 1) + nb. A diagonal
+        # view's upper triangle aliases positions outside the band's nonzeros (the rows of block
+        # k + 2, and row nb - 1 of the subdiagonal block, which its own write restores after):
+        # the factor's upper triangle is zero (``clean``), so writing the diagonal block first
+        # and the subdiagonal one after leaves exactly the band (``factor``)
+        it = self._band.itemsize
+        self._band_d = np.lib.stride_tricks.as_strided(self._band, (N, nb, nb), (nb * (kd + 1) * it, it, kd * it),
+                                                       writeable=True) if n_t else None
+        self._band_o = (np.lib.stride_tricks.as_strided(self._band[nb:], (N - 1, nb, nb), (nb * (kd + 1) * it, it, kd * it),
+                                                        writeable=True) if N > 1 else None)
+        self._all_dst = np.concatenate([self._h_dst, self._jj_dst])
         self._Jrow, self._Jcol = rJ, cJ
         self._rH, self._cH = rH, cH
         self.n_far = len(self._far)
@@ -228,8 +241,8 @@ class StructuredKKT:
         False when it is not positive definite (a Cholesky pivot <= 0 or not finite)."""
         N, nb, nc = self.N, self.nb, self.nc
         o_D, o_F, o_B, o_G = self._o
-        w = np.concatenate([h_nz[self._h_src], j_nz[self._jj_a] * j_nz[self._jj_b] / EPS_C])
-        buf = np.bincount(np.concatenate([self._h_dst, self._jj_dst]), weights=w, minlength=self._size)
+        w = np.concatenate([h_nz[self._h_src], j_nz[self._jj_a] * j_nz[self._jj_b] * (1.0 / EPS_C)])
+        buf = np.bincount(self._all_dst, weights=w, minlength=self._size)
         buf[self._diag_dst] += delta + REG_X
         # far entries: |h| onto the two diagonals, -|h| w w^T into the border
         hf = h_nz[self._far]
@@ -259,8 +272,7 @@ class StructuredKKT:
         ent_k, ent_r, ent_c, ent_v = ent_k[by_k], ent_r[by_k], ent_c[by_k], ent_v[by_k]
         ent_lo = np.searchsorted(ent_k, np.arange(N), side="left")
         ent_hi = np.searchsorted(ent_k, np.arange(N), side="right")
-        Lk = np.empty((N, nb, nb))
-        Lo = np.empty((max(N - 1, 0), nb, nb))
+        band_d, band_o = self._band_d, self._band_o
         Y = np.zeros((self.n_t, nbd), order="F")  # L^{-1} [B, W]: a far column from its first instant on
         dpotrf, dtrsm, dsyrk = lapack.dpotrf, blas.dtrsm, blas.dsyrk
         prev = None
@@ -272,7 +284,9 @@ class StructuredKKT:
             L, info = dpotrf(Ak, lower=1, clean=1, overwrite_a=0)
             if info != 0:
                 return self._fail()
-            Lk[k] = L
+            band_d[k] = L  # the upper triangle zero (clean = 1): see the views in __init__
+            if k:
+                band_o[k - 1] = prev  # after block k - 1's diagonal write, which aliased its row nb - 1
             wk = nc + int(act[k])
             T = np.zeros((nb, wk))
             T[:, :nc] = Bc[k]
@@ -289,7 +303,6 @@ class StructuredKKT:
             y_prev = Yk
             if k < N - 1:
                 prev = dtrsm(1.0, L, F[k].T, side=1, lower=1, trans_a=1)  # F_k^T L_k^-T
-                Lo[k] = prev
         Gaug = np.zeros((nbd, nbd))
         Gaug[:nc, :nc] = G
         if K:
@@ -302,8 +315,6 @@ class StructuredKKT:
                 return self._fail()
         else:
             LS = np.zeros((0, 0))
-        tr, tc = self._tril
-        self._band[self._band_pos] = np.concatenate([Lk[:, tr, tc].ravel(), Lo.ravel()])
         self._Y, self._LS = Y, LS
         self._K = K
         self.ok = True
