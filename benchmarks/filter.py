@@ -2,6 +2,7 @@
 
     python benchmarks/filter.py [--out benchmarks/out] [--window 10] [--skip-biking]
     python benchmarks/filter.py --step-cost [--repeats 2] [--set KEY=VALUE ...]
+                                [--variant NAME=KEY=VALUE,KEY=VALUE ...] [--tag TAG]
 
 Writes ``filter.json`` and ``filter.md``: per-step latency (median, p99) on the 7-sensor walking
 session with the given window, and where a step's time goes (wall and CPU of this thread per
@@ -19,6 +20,14 @@ semi-definite projection by eigendecomposition (``_before_elimination``); the ba
 strapdown prediction and the layout's index cache stay (~1 ms of the warm start). Writes
 ``filter_step_cost.json`` / ``.md``: per part CPU median / mean / p99, the whole step's
 median / p99, iterations, steps not converged, pelvis RMSE and heading RMSE.
+
+``--variant`` (repeatable) replaces the before / after pair by named configurations (their
+``--set`` assignments on top of the common ones; the name ``before`` keeps its patches), e.g.
+the backends and the real-time iteration: ``--variant ipopt= --variant
+structured=solver_options.backend=gauss-newton,solver_options.gn_step=structured --variant
+structured-rt1=...,filter_iterations=1``; the order alternates per round. ``--tag``: the
+files are ``filter_step_cost_<tag>.json`` / ``.md``. The table then also gives the median
+iterations per step and the steps stopped at the iteration cap.
 """
 
 from __future__ import annotations
@@ -93,7 +102,14 @@ def step_cost(args) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    res: dict = {"window": args.window, "overrides": args.overrides, "runs": []}
+    variants = [("before", []), ("after", [])]
+    if args.variants:
+        variants = []
+        for v in args.variants:
+            name, _, sets = v.partition("=")
+            variants.append((name, [x for x in sets.split(",") if x]))
+    res: dict = {"window": args.window, "overrides": args.overrides, "variants": dict(variants), "runs": []}
+    stem = f"filter_step_cost_{args.tag}" if args.tag else "filter_step_cost"
     with tempfile.TemporaryDirectory() as td:
         sessions = {}
         for name, sc, dur in (("walk30", "walking", 30.0), ("bike45", "biking", 45.0)):
@@ -105,10 +121,12 @@ def step_cost(args) -> int:
                 cfg = api.EstimatorConfig(solver="filter", window=args.window).with_overrides(args.overrides)
                 if name.startswith("bike"):
                     cfg = cfg.with_terms(contacts=False)
-                for variant in (("before", "after") if rep % 2 == 0 else ("after", "before")):
+                order = variants if rep % 2 == 0 else variants[::-1]
+                for variant, sets in order:
+                    vcfg = cfg.with_overrides(sets) if sets else cfg
                     with _Before() if variant == "before" else contextlib.nullcontext():
                         c0 = time.process_time()
-                        est = api.estimate(s, cfg)
+                        est = api.estimate(s, vcfg)
                         cpu = time.process_time() - c0
                     m = _eval(est, s, Path(td), f"{name}_{variant}")
                     bd = est.stats.extra["step_breakdown"]
@@ -116,22 +134,29 @@ def step_cost(args) -> int:
                            "cpu_ms": bd["cpu_ms"], "cpu_p99_ms": bd["cpu_p99_ms"], "cpu_step_ms": bd["cpu_step_ms"],
                            "process_cpu_s": cpu, "iterations": int(est.stats.iterations),
                            "steps_not_converged": est.stats.extra["steps_not_converged"],
+                           "steps_at_cap": est.stats.extra.get("steps_at_cap", 0),
+                           "median_iterations": est.stats.extra.get("median_iterations"),
+                           "max_violation": float(est.stats.max_violation), "settings": sets,
                            "pelvis_rmse_h_m": m["pelvis_rmse_h_m"], "heading_rmse_deg": m["heading_rmse_deg"]}
                     res["runs"].append(row)
                     print(json.dumps({k: v for k, v in row.items() if k not in ("cpu_ms", "cpu_p99_ms")}), flush=True)
-    (out / "filter_step_cost.json").write_text(json.dumps(res, indent=1, default=float))
-    md = ["# Filter step cost: before / after", "", f"window L = {args.window}, overrides {args.overrides or 'none'}; "
+    (out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=float))
+    md = [f"# Filter step cost: {' / '.join(n for n, _ in variants)}", "",
+          "; ".join(f"{n}: {', '.join(v) or 'default'}" for n, v in variants), "",
+          f"window L = {args.window}, overrides {args.overrides or 'none'}; "
           "CPU ms of this thread per steady-state step, median / mean (p99), each run", ""]
     parts = [p_ for p_ in res["runs"][0]["cpu_ms"] if p_ not in ("setup", "gate")]
-    md += ["| session | variant | round | " + " | ".join(parts) + " | step median / p99 | iterations | not conv. | RMSE h (m) | heading (deg) |",
-           "|" + "---|" * (len(parts) + 8)]
+    md += ["| session | variant | round | " + " | ".join(parts) + " | step median / p99 | iterations (median per step) | "
+           "not conv. | at cap | RMSE h (m) | heading (deg) |",
+           "|" + "---|" * (len(parts) + 9)]
     for r in res["runs"]:
         cells = [f"{r['cpu_ms'][p_][0]:.2f} / {r['cpu_ms'][p_][1]:.2f} ({r['cpu_p99_ms'][p_]:.1f})" for p_ in parts]
         md.append(f"| {r['session']} | {r['variant']} | {r['round']} | " + " | ".join(cells)
-                  + f" | {r['cpu_step_ms'][0]:.1f} / {r['cpu_step_ms'][2]:.1f} | {r['iterations']} | {r['steps_not_converged']}"
+                  + f" | {r['cpu_step_ms'][0]:.1f} / {r['cpu_step_ms'][2]:.1f} | {r['iterations']} ({r['median_iterations']:g})"
+                  f" | {r['steps_not_converged']} | {r['steps_at_cap']}"
                   f" | {r['pelvis_rmse_h_m']:.5f} | {r['heading_rmse_deg']:.5f} |")
-    (out / "filter_step_cost.md").write_text("\n".join(md) + "\n")
-    print(f"wrote {out / 'filter_step_cost.json'} and {out / 'filter_step_cost.md'}")
+    (out / f"{stem}.md").write_text("\n".join(md) + "\n")
+    print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}")
     return 0
 
 
@@ -143,6 +168,9 @@ def main() -> int:
     ap.add_argument("--step-cost", action="store_true", help="the step's CPU before / after (module docstring)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], dest="overrides")
+    ap.add_argument("--variant", action="append", default=[], dest="variants",
+                    help="--step-cost: NAME=KEY=VALUE,KEY=VALUE (repeatable; module docstring)")
+    ap.add_argument("--tag", default="", help="--step-cost: output file suffix")
     args = ap.parse_args()
     if args.step_cost:
         return step_cost(args)

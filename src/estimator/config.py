@@ -415,6 +415,14 @@ class EstimatorConfig:
     use_given_contacts: bool = False
     filter_max_iter: int = 10
     filter_tol: float = 1e-6
+    #: the filter's iterations per step: ``converge`` (iterate each window to ``filter_tol``,
+    #: at most ``filter_max_iter``) or a positive integer n, the real-time iteration (Diehl et
+    #: al.'s scheme for moving-horizon estimation): at most n Newton-type steps per window from
+    #: the shifted warm start, the estimate the iterate; with the Gauss-Newton backend the
+    #: regularisation is carried from the previous step (raised only when the factorization
+    #: fails) and a short line-search step is not refactorised. A step stopped at n is counted
+    #: as not converged to tolerance (``steps_at_cap``; docs/filter.md, "Real-time iteration")
+    filter_iterations: str = "converge"
     filter_covariance: bool = True
     #: the filter's marginalisations carry the arrival prior's heading direction onto the
     #: current estimate's (``filter.transport_heading``): a prior linearised at an earlier
@@ -483,6 +491,11 @@ class EstimatorConfig:
         _choice("gnss_rule", self.gnss_rule, ("next", "exact"))
         if self.window < 1:
             raise InputError(f"window must be >= 1, got {self.window}")
+        fi = str(self.filter_iterations).strip()
+        if fi != "converge" and not (fi.isdigit() and int(fi) >= 1):
+            raise InputError(f"filter_iterations must be 'converge' or a positive integer, got {self.filter_iterations!r}",
+                             field="filter_iterations")
+        object.__setattr__(self, "filter_iterations", fi)
         if not (0 <= self.filter_calibrate_s < float("inf")):
             raise InputError(f"filter_calibrate_s must be >= 0 s (0 = off), got {self.filter_calibrate_s}")
         if not (0 <= self.foot_bias_up_settle_s < float("inf")):
@@ -491,6 +504,11 @@ class EstimatorConfig:
             raise InputError(f"imu_max_gap_s must be positive, got {self.imu_max_gap_s}")
         if not (0.5 <= self.rate_hz <= 100):
             raise InputError(f"rate_hz must be within 0.5-100 Hz, got {self.rate_hz}")
+
+    @property
+    def filter_iteration_cap(self) -> int | None:
+        """``filter_iterations`` as the real-time iteration's count, or None (``converge``)."""
+        return None if self.filter_iterations == "converge" else int(self.filter_iterations)
 
     # -- serialisation -------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

@@ -321,9 +321,10 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     K1 = len(pre.t_s)
     Lw = min(cfg.window, K1 - 1) if K1 > 1 else 0
     T = pre.T_s
+    cap = cfg.filter_iteration_cap  # the real-time iteration's steps per window (None: to tolerance)
     sopt = dataclasses.replace(
         cfg.solver_options,
-        max_iter=cfg.filter_max_iter,
+        max_iter=cfg.filter_max_iter if cap is None else min(cap, cfg.filter_max_iter),
         tol=cfg.filter_tol,
         acceptable_tol=max(cfg.filter_tol, cfg.solver_options.acceptable_tol),
         ipopt={"acceptable_iter": 1, **FILTER_MUMPS.get(cfg.solver_options.linear_solver, {}), **cfg.solver_options.ipopt},
@@ -342,7 +343,10 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
             for name in rep.get("built", {}):
                 cg_built[name] = rep["built"][name]
             prob.set_lever_arm(antenna_lever_arm(session, pre, spec, cfg))
-            cache[key] = (prob, make_solver(prob.nlp, sopt, f"filter_{n}_{int(arrival)}"))
+            solver = make_solver(prob.nlp, sopt, f"filter_{n}_{int(arrival)}")
+            if cap is not None and hasattr(solver, "real_time"):  # the Gauss-Newton backend
+                solver.real_time = cap
+            cache[key] = (prob, solver)
             if arrival and SHIFT_PARAMETERS:
                 sh = ShiftedParameters(prob)
                 shifters[key] = sh if sh.ok else None
@@ -367,6 +371,7 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
     iters = np.zeros(K1, dtype=int)
     statuses: list[str] = []
     n_bad = 0
+    n_cap = 0  # steps stopped by the iteration limit with their constraints met (not converged to tol)
     worst_status = "Solve_Succeeded"
     arrival = None
     run_prior = None
@@ -503,10 +508,16 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         clock.mark("gate")
         x, lam_g, lam_x, stats = run(solver, prob.nlp, x0, p, cost_terms=False)
         clock.mark("solve")
-        ok = stats.converged or (stats.status == "Maximum_Iterations_Exceeded" and stats.max_violation < 1e-6)
+        # a step stopped by the iteration limit is kept when its constraints are met; under the
+        # real-time iteration (``filter_iterations`` an integer) the cap is the scheme, and its
+        # iterate is the estimate whatever its residual violation (reported: max_violation)
+        at_cap = stats.status == "Maximum_Iterations_Exceeded"
+        ok = stats.converged or (at_cap and (cap is not None or stats.max_violation < 1e-6))
         if not ok:
             n_bad += 1
             worst_status = stats.status
+        elif not stats.converged:
+            n_cap += 1
         total_iter += stats.iterations
         t_fun += stats.t_function_s
         t_la += stats.t_linear_algebra_s
@@ -610,6 +621,10 @@ def run_filter(session, pre, cfg, dims, set_name, sensor_segments, chain, progre
         n_g=int(cache[next(iter(cache))][0].nlp.n_g),
         build_s=build_s,
         extra={"window": Lw, "steps": K1, "steps_not_converged": n_bad,
+               # steps stopped by the iteration limit (the real-time iteration's cap, or
+               # filter_max_iter) with the constraints met: their estimate is the iterate, not
+               # converged to filter_tol, and not counted in steps_not_converged
+               "steps_at_cap": n_cap, "filter_iterations": cfg.filter_iterations,
                "median_iterations": float(np.median(iters[k_begin:])) if K1 > k_begin else float("nan"),
                "step_breakdown": clock.summary(max(Lw + 1, k_begin), K1),
                "arrival_gauge": gauge_summary(gauge, pre.t_s)},

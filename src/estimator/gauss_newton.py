@@ -96,6 +96,11 @@ DELTA_W_MAX = 1e40
 #: that cuts the step below STEP_RETRY refactorises with ten times the regularisation, at
 #: most SQP_RETRIES times per iteration
 DELTA_W_ZERO, STEP_RETRY, SQP_RETRIES = 1e-4, 0.1, 4
+#: the real-time iteration starts from the least-squares multipliers of its warm start
+RT_LSQ_MULTIPLIERS = True
+#: the real-time iteration's carried regularisation decays by this factor per solve (zero
+#: below DELTA_W_ZERO): a raise at one step does not damp all later ones
+RT_DELTA_DECAY = 1.0 / 3.0
 #: second-order corrections per rejected full step, at most
 MAX_SOC = 4
 #: refinement against the unregularised KKT matrix: at most REFINE_STEPS, to REFINE_TOL relative
@@ -482,6 +487,17 @@ class GaussNewtonSolver:
             j_nz = j_nz.copy()
             t_fun += time.perf_counter() - ta
             Jm = sps.csc_matrix((j_nz, self._Jrow, self._Jcolind), shape=(m, n))
+            if it == 0 and rt is not None and lam_g0 is None and m and RT_LSQ_MULTIPLIERS:
+                # the real-time iteration's one or two steps need the constraints' curvature
+                # from the first: the least-squares multipliers of the warm start,
+                # argmin ||grad f + J^T lam|| (IPOPT's initial estimate), not zero
+                JJ = (Jm @ Jm.T).tocsc()
+                try:
+                    lam = spla.spsolve(JJ + 1e-12 * sps.identity(m, format="csc"), -(Jm @ grad))
+                except RuntimeError:
+                    lam = np.zeros(m)
+                if not np.all(np.isfinite(lam)):
+                    lam = np.zeros(m)
             dual = grad + Jm.T @ lam
             s_d = max(S_MAX, float(np.sum(np.abs(lam))) / max(m, 1)) / S_MAX
             stat = float(np.max(np.abs(dual), initial=0.0))
@@ -528,8 +544,9 @@ class GaussNewtonSolver:
                     d_w = d_w_last / 10.0 if d_w_last / 10.0 >= DELTA_W_ZERO else 0.0
                     first_raise = DELTA_W0 if d_w_last == 0.0 else max(DELTA_W_MIN, KAPPA_MINUS * d_w_last)
                 else:  # the real-time iteration: the last step's regularisation, raised only on failure
-                    d_w = d_w_last
-                    first_raise = DELTA_W0
+                    d_w = d_w_last * RT_DELTA_DECAY if first_iteration else d_w_last
+                    d_w = d_w if d_w >= DELTA_W_ZERO else 0.0
+                    first_raise = DELTA_W0 if d_w == 0.0 else max(DELTA_W_MIN, d_w)
                 for retry in range(retries + 1):
                     kappa = KAPPA_PLUS_FIRST if d_w_last == 0.0 else KAPPA_PLUS
                     sol, kkt, d_w, k = self._sqp_step(h_nz, j_nz, rhs, d_w, first_raise, kappa)
