@@ -260,8 +260,10 @@ class GaussNewtonSolver:
         else:
             ldl = self._ldl
 
+        K0l = K0u.T  # the transposed view once (scipy builds it, with its checks, at every .T)
+
         def apply(y):
-            return K0u @ y + K0u.T @ y - dg * y
+            return K0u @ y + K0l @ y - dg * y
 
         n = self.n
 
