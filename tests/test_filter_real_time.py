@@ -140,3 +140,21 @@ def test_reused_factor_storage_gives_the_same_solve(window):
     outside = np.ones(len(sk._band), bool)
     outside[sk._band_pos] = False
     assert not np.any(sk._band[outside])
+
+
+def test_linearize_through_bound_arrays_equals_the_dm_call(window):
+    """``AssembledNLP.linearize`` (bound arrays) equals the mapped function's DM call on every
+    stage of a window, exactly, also when called twice at different points in a row."""
+    prob, x, p = window
+    nlp = prob.nlp
+    sel = {d.stage.name: np.arange(d.stage.n_inst) for d in nlp.derivs if d.stage.n_inst}
+    x2 = x + 1e-3 * np.random.default_rng(0).normal(size=len(x))
+    first, second = nlp.linearize(x, p, sel), nlp.linearize(x2, p, sel)
+    for xx, got in ((x, first), (x2, second)):
+        for d, (s, vi, val, jac) in zip([d for d in nlp.derivs if d.stage.n_inst], got):
+            m = s.n_inst
+            TH = p[s.par_idx].T if s.par_idx.shape[1] else np.zeros((0, m))
+            v0, j0 = nlp._res_jac(d, m)(xx[s.var_idx].T, TH)
+            v0 = np.asarray(v0).reshape(s.n_out, m).T
+            j0 = np.asarray(j0).reshape(s.n_out, m, vi.shape[1]).transpose(1, 0, 2)
+            assert np.array_equal(val, v0) and np.array_equal(jac, j0), s.name
