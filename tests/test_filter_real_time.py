@@ -142,9 +142,15 @@ def test_reused_factor_storage_gives_the_same_solve(window):
     assert not np.any(sk._band[outside])
 
 
-def test_linearize_through_bound_arrays_equals_the_dm_call(window):
+@pytest.mark.parametrize("cached", [True, False], ids=["cached", "fresh"])
+def test_linearize_through_bound_arrays_equals_the_dm_call(window, monkeypatch, cached):
     """``AssembledNLP.linearize`` (bound arrays) equals the mapped function's DM call on every
-    stage of a window, exactly, also when called twice at different points in a row."""
+    stage of a window, exactly, also when called twice at different points in a row; with the
+    bound arrays kept between calls and with fresh ones (a large output's)."""
+    from gnssmocap.estimator import assembly
+
+    if not cached:
+        monkeypatch.setattr(assembly, "BUFFER_CACHE_MAX", 0)
     prob, x, p = window
     nlp = prob.nlp
     sel = {d.stage.name: np.arange(d.stage.n_inst) for d in nlp.derivs if d.stage.n_inst}

@@ -226,12 +226,20 @@ _RJ_MAP: dict = {}
 
 
 def buffered(fun: ca.Function) -> "BufferedFunction":
-    """This thread's ``BufferedFunction`` of ``fun`` (cached with the function)."""
+    """This thread's ``BufferedFunction`` of ``fun``, cached with the function when its outputs
+    are small (at most ``BUFFER_CACHE_MAX`` values: the filter's and the seams' few instants);
+    a larger one (a whole horizon's linearisation) gets a fresh one, freed after the call."""
+    if sum(fun.nnz_out(i) for i in range(fun.n_out())) > BUFFER_CACHE_MAX:
+        return BufferedFunction(fun)
     key = (id(fun), threading.get_ident())
     hit = _BUFFERS.get(key)
     if hit is None or hit.fun is not fun:
         hit = _BUFFERS[key] = BufferedFunction(fun)
     return hit
+
+
+#: the largest output (values) whose bound arrays ``buffered`` keeps between calls (2 MB)
+BUFFER_CACHE_MAX = 1 << 18
 
 
 _BUFFERS: dict = {}
