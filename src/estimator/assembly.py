@@ -273,6 +273,14 @@ class BufferedFunction:
             self._out.append(a)
             self._dense.append(None if sp.is_dense() else (sp.numel(), np.asarray(sp.find(), dtype=np.int64)))
 
+    def bind(self, i: int, array: np.ndarray) -> None:
+        """Make ``array`` (float64, contiguous, input i's size) input i's storage: several
+        functions can then share one parameter vector, written once."""
+        if array.dtype != np.float64 or not array.flags.c_contiguous or array.size != self._in[i].size:
+            raise ValueError(f"{self.fun.name()}: input {i} needs a contiguous float64 array of {self._in[i].size}")
+        self._buf.set_arg(i, memoryview(array))
+        self._in[i] = array
+
     def set(self, i: int, value) -> None:
         """Copy ``value`` into input i (e.g. the parameter vector, once per solve)."""
         self._in[i][:] = np.ravel(value.full() if isinstance(value, ca.DM) else value)

@@ -153,6 +153,9 @@ class GaussNewtonSolver:
         self.f_grad, self.f_jac, self.f_hess = _Buffered(fo["grad_f"]), _Buffered(f_jac), _Buffered(f_hess)
         self.f_val, self.g_val = _Buffered(nlp.f_fun), _Buffered(nlp.g_fun)
         self._buffered = (self.f_grad, self.f_jac, self.f_hess, self.f_val, self.g_val)
+        self._p = np.zeros(nlp.n_p)  # the parameter vector, one array bound to all five
+        for fb in self._buffered:
+            fb.bind(1, self._p)
         n, m = nlp.n_x, nlp.n_g
         self.n, self.m = n, m
         self._Jrow = np.asarray(self.sp_J.row(), dtype=np.int64)
@@ -455,10 +458,9 @@ class GaussNewtonSolver:
         n, m = self.n, self.m
         x = np.asarray(x0, dtype=float).copy()
         lam = np.zeros(m) if lam_g0 is None else np.asarray(lam_g0, dtype=float).copy()
-        # the parameters copied into every function's input once: converting the numpy vector
-        # (~600 k entries on the 80 s walk) at every call cost 0.3 s, ten times the evaluation
-        for fb in self._buffered:
-            fb.set(1, np.asarray(p, dtype=float))
+        # the parameters copied once into the array every function reads: converting the numpy
+        # vector (~600 k entries on the 80 s walk) at every call cost 0.3 s, ten times the evaluation
+        self._p[:] = np.asarray(p, dtype=float).ravel()
         rhs_g = self.nlp.lbg  # equality: g(x) = lbg = ubg
         mu = 1.0
         delta = 0.0
