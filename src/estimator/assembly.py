@@ -249,10 +249,11 @@ class BufferedFunction:
     """A casadi Function evaluated into preallocated numpy arrays (``Function.buffer``): no
     DM is built for the inputs nor the outputs. On a filter window (n = 1,022) a DM call with
     its conversions cost ~0.2 ms against ~0.02 ms for the evaluation itself, and a window's
-    solve makes ~35 of them. One per thread where functions are shared (``buffered``). ``__call__(*inputs)`` copies each input into its bound array,
-    evaluates and returns the outputs as dense arrays (column vectors flattened; an output
-    whose sparsity is not dense is scattered into its dense shape). The returned arrays are
-    this object's own and are overwritten by the next call: copy what must outlive it."""
+    solve makes ~7-35 of them. One per thread where functions are shared (``buffered``).
+    ``__call__(*inputs)`` copies each input into its bound array, evaluates and returns the
+    outputs as dense arrays (column-major, flattened; an output whose sparsity is not dense is
+    scattered into its dense shape). The returned arrays are this object's own and are
+    overwritten by the next call: copy what must outlive it."""
 
     def __init__(self, fun: ca.Function):
         self.fun = fun
