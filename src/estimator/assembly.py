@@ -24,6 +24,7 @@ stages (``hessian="gauss-newton"``, constraint curvature always exact).
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -222,6 +223,85 @@ _FOPTS = {"cse": True}
 _DERIV_CACHE: dict = {}
 _RJ_CACHE: dict = {}
 _RJ_MAP: dict = {}
+
+
+def buffered(fun: ca.Function) -> "BufferedFunction":
+    """This thread's ``BufferedFunction`` of ``fun``, cached with the function when its outputs
+    are small (at most ``BUFFER_CACHE_MAX`` values: the filter's and the seams' few instants);
+    a larger one (a whole horizon's linearisation) gets a fresh one, freed after the call."""
+    if sum(fun.nnz_out(i) for i in range(fun.n_out())) > BUFFER_CACHE_MAX:
+        return BufferedFunction(fun)
+    key = (id(fun), threading.get_ident())
+    hit = _BUFFERS.get(key)
+    if hit is None or hit.fun is not fun:
+        hit = _BUFFERS[key] = BufferedFunction(fun)
+    return hit
+
+
+#: the largest output (values) whose bound arrays ``buffered`` keeps between calls (2 MB)
+BUFFER_CACHE_MAX = 1 << 18
+
+
+_BUFFERS: dict = {}
+
+
+class BufferedFunction:
+    """A casadi Function evaluated into preallocated numpy arrays (``Function.buffer``): no
+    DM is built for the inputs nor the outputs. On a filter window (n = 1,022) a DM call with
+    its conversions cost ~0.2 ms against ~0.02 ms for the evaluation itself, and a window's
+    solve makes ~7-35 of them. One per thread where functions are shared (``buffered``).
+    ``__call__(*inputs)`` copies each input into its bound array, evaluates and returns the
+    outputs as dense arrays (column-major, flattened; an output whose sparsity is not dense is
+    scattered into its dense shape). The returned arrays are this object's own and are
+    overwritten by the next call: copy what must outlive it."""
+
+    def __init__(self, fun: ca.Function):
+        self.fun = fun
+        self._buf, self._eval = fun.buffer()
+        self._in = []
+        for i in range(fun.n_in()):
+            sp = fun.sparsity_in(i)
+            if not sp.is_dense():
+                raise ValueError(f"{fun.name()}: input {i} is not dense")
+            a = np.zeros(sp.nnz())
+            self._buf.set_arg(i, memoryview(a))
+            self._in.append(a)
+        self._out, self._dense = [], []
+        for i in range(fun.n_out()):
+            sp = fun.sparsity_out(i)
+            a = np.zeros(sp.nnz())
+            self._buf.set_res(i, memoryview(a))
+            self._out.append(a)
+            self._dense.append(None if sp.is_dense() else (sp.numel(), np.asarray(sp.find(), dtype=np.int64)))
+
+    def bind(self, i: int, array: np.ndarray) -> None:
+        """Make ``array`` (float64, contiguous, input i's size) input i's storage: several
+        functions can then share one parameter vector, written once."""
+        if array.dtype != np.float64 or not array.flags.c_contiguous or array.size != self._in[i].size:
+            raise ValueError(f"{self.fun.name()}: input {i} needs a contiguous float64 array of {self._in[i].size}")
+        self._buf.set_arg(i, memoryview(array))
+        self._in[i] = array
+
+    def set(self, i: int, value) -> None:
+        """Copy ``value`` into input i (e.g. the parameter vector, once per solve)."""
+        self._in[i][:] = np.ravel(value.full() if isinstance(value, ca.DM) else value)
+
+    def __call__(self, *inputs) -> list[np.ndarray]:
+        """Evaluate with the leading inputs replaced by ``inputs`` (the others, and a None, as
+        last set)."""
+        for a, v in zip(self._in, inputs):
+            if v is not None:
+                a[:] = np.ravel(v.full() if isinstance(v, ca.DM) else v)
+        self._eval()
+        out = []
+        for a, d in zip(self._out, self._dense):
+            if d is None:
+                out.append(a)
+            else:
+                full = np.zeros(d[0])
+                full[d[1]] = a
+                out.append(full)
+        return out
 
 
 def residual_jacobian_function(stage: Stage) -> ca.Function:
@@ -527,12 +607,13 @@ class AssembledNLP:
             inst = np.asarray(inst, dtype=np.int64)
             m = len(inst)
             vi = s.var_idx[inst]
-            Z = x[vi].T
-            TH = p[s.par_idx[inst]].T if s.par_idx.shape[1] else np.zeros((0, m))
-            val, jac = self._res_jac(d, m)(Z, TH)
-            val = np.asarray(val).reshape(s.n_out, m).T
             n_z = vi.shape[1]
-            jac = np.asarray(jac).reshape(s.n_out, m, n_z).transpose(1, 0, 2) if m > 1 else np.asarray(jac).reshape(1, s.n_out, n_z)
+            # the mapped function's inputs (n_z, m) and (n_th, m) column-major, i.e. x[vi] row by
+            # row; its outputs (n_out, m) and (n_out, m n_z) column-major, into bound arrays
+            th = p[s.par_idx[inst]].ravel() if s.par_idx.shape[1] else np.zeros(0)
+            val, jac = buffered(self._res_jac(d, m))(x[vi].ravel(), th)
+            val = val.reshape(m, s.n_out).copy()
+            jac = jac.reshape(m, n_z, s.n_out).transpose(0, 2, 1).copy()
             out.append((s, vi, val, jac))
         return out
 
