@@ -14,7 +14,8 @@ from gnssmocap.estimator import estimate as E
 from gnssmocap.estimator.elimination import StepLinearization, null_space
 from gnssmocap.estimator.config import Calibrate, EstimatorConfig, SmootherWindows, SolverOptions
 from gnssmocap.estimator.preprocess import preprocess
-from gnssmocap.estimator.windowed import marginalize_span, slice_preprocessed, use_windows, window_bounds
+from gnssmocap.estimator.layout import Layout
+from gnssmocap.estimator.windowed import marginalize_span, prior_step, slice_preprocessed, use_windows, window_bounds
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.sim import SimConfig, simulate
 from reference_elimination import covariance_at as reference_covariance_at
@@ -22,6 +23,9 @@ from reference_elimination import linearize_instant, marginalize_instant
 
 #: 3.5 s windows overlapping by 1.5 s: five windows over a 12 s session
 SMALL = SmootherWindows(above_s=1.0, length_s=3.5, overlap_s=1.5)
+#: ... every window solved in every sweep (``resolve_tol = 0``): for the tests that compare
+#: solves one for one, or estimates to tighter than a skipped solve's effect
+SMALL_EVERY = replace(SMALL, resolve_tol=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -166,6 +170,50 @@ def test_kept_functionals_are_the_constrained_gaussians_marginal():
         np.testing.assert_allclose(gm, -ref @ (M @ mu), rtol=1e-7, atol=1e-9 * np.abs(gm).max())
 
 
+def _keep_functionals_dense(Lam, g, A0, n0, E):
+    """The former form of ``_keep_functionals``: the change of variables M as a dense matrix,
+    ``marginal_information(M^T Lam M)`` (the reference for the block form)."""
+    from gnssmocap.estimator.elimination import marginal_information
+
+    N = null_space(A0, n0)
+    n = Lam.shape[0]
+    if E.shape[1] == 0:
+        M = np.zeros((n, N.shape[1] + n - n0))
+        M[:n0, : N.shape[1]] = N
+        M[n0:, N.shape[1]:] = np.eye(n - n0)
+        return marginal_information(M.T @ Lam @ M, np.zeros((0, N.shape[1])), N.shape[1], g=M.T @ g)
+    U = N.T @ E
+    Bk = N @ U @ np.linalg.inv(U.T @ U)
+    Be = N @ null_space(U.T, U.shape[0])
+    ne, nk, nr = Be.shape[1], E.shape[1], n - n0
+    M = np.zeros((n, ne + nr + nk))
+    M[:n0, :ne] = Be
+    M[n0:, ne : ne + nr] = np.eye(nr)
+    M[:n0, ne + nr :] = Bk
+    return marginal_information(M.T @ Lam @ M, np.zeros((0, ne)), ne, g=M.T @ g)
+
+
+def test_kept_functionals_by_blocks_equal_the_dense_change_of_variables():
+    """The seam prior's per-instant marginal formed by blocks (never multiplying by the change
+    of variables' identity part) is the dense form's to round-off, at a seam's sizes (an
+    instant of 7 sensors, 25 joint rows, ~110 remaining columns, 0-3 kept heights)."""
+    from gnssmocap.estimator.windowed import _keep_functionals
+
+    rng = np.random.default_rng(7)
+    n0, nr, nc = 91, 112, 25
+    n = n0 + nr
+    B = rng.standard_normal((n + 10, n))
+    Lam, g = B.T @ B, rng.standard_normal(n)
+    A0 = rng.standard_normal((nc, n0))
+    for m in (0, 1, 3):
+        E = np.zeros((n0, m))
+        E[[2, 14, 50][:m], np.arange(m)] = 1.0
+        Lm, gm = _keep_functionals(Lam, g, A0, n0, E)
+        Ld, gd = _keep_functionals_dense(Lam, g, A0, n0, E)
+        assert np.abs(Lm - Ld).max() <= 1e-9 * np.abs(Ld).max(), m
+        assert np.abs(gm - gd).max() <= 1e-9 * np.abs(gd).max(), m
+
+
 def test_a_window_that_does_not_converge_makes_the_estimate_not_converged(noise_free, tmp_path):
     cfg = EstimatorConfig(smoother_windows=SMALL, solver_options=SolverOptions(max_iter=2))
     est = api.estimate(noise_free, cfg)
@@ -251,7 +299,7 @@ def test_later_sweeps_resume_each_windows_decisions(monkeypatch):
         return est
 
     monkeypatch.setattr(W, "run_smoother", spy)
-    est = api.estimate(s, EstimatorConfig(smoother_windows=SMALL))
+    est = api.estimate(s, EstimatorConfig(smoother_windows=SMALL_EVERY))
     nw = len(est.stats.extra["windows"])
     assert len(calls) == nw + 2 * (nw - 1)  # three sweeps
     assert all(r is None for r, _ in calls[:nw])  # the first sweep decides
@@ -270,7 +318,7 @@ def test_later_sweeps_resume_each_windows_decisions(monkeypatch):
         last[w] = final
     assert rejected_somewhere  # the outliers were rejected in a first solve and carried on
     calls.clear()
-    api.estimate(s, EstimatorConfig(smoother_windows=replace(SMALL, resume="off")))
+    api.estimate(s, EstimatorConfig(smoother_windows=replace(SMALL_EVERY, resume="off")))
     assert len(calls) == nw + 2 * (nw - 1) and all(r is None for r, _ in calls)
 
 
@@ -279,9 +327,9 @@ def test_resumed_sweeps_reach_the_same_estimate(noise_free):
     """Resuming (primal and dual warm start, the decisions kept) changes where IPOPT starts,
     not where it ends: the same estimate as starting every solve afresh, to the solver's
     tolerance."""
-    off = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=replace(SMALL, resume="off")))
+    off = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=replace(SMALL_EVERY, resume="off")))
     assert off.converged
-    for sw in (SMALL, replace(SMALL, warm_duals=True)):
+    for sw in (SMALL_EVERY, replace(SMALL_EVERY, warm_duals=True)):
         on = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=sw))
         assert on.converged
         d = np.linalg.norm(on.segments["pelvis"].p_L - off.segments["pelvis"].p_L, axis=1)
@@ -325,7 +373,7 @@ def test_a_resumed_window_whose_exact_pass_fails_is_solved_again_clipped(noise_f
     # the first sweep clipped, so that only the resumed solves are on the exact form (with the
     # default, exact-final, a first-sweep window's failed exact pass restarts that window
     # clipped from its initial guess: tests/test_stance_height_hessian.py)
-    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL).with_overrides(
+    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL_EVERY).with_overrides(
         ["solver_options.stance_height_hessian=clipped"])
     est = api.estimate(noise_free, cfg)
     nw = len(est.stats.extra["windows"])
@@ -336,3 +384,56 @@ def test_a_resumed_window_whose_exact_pass_fails_is_solved_again_clipped(noise_f
     ref = api.estimate(noise_free, cfg)
     d = np.linalg.norm(ref.segments["pelvis"].p_L - est.segments["pelvis"].p_L, axis=1)
     assert d.max() < 1e-4
+
+
+def test_prior_step_is_the_mean_shift_in_the_priors_information_metric():
+    """``prior_step``: unchanged priors 0; a prior whose mean moved by d (same information H)
+    sqrt(d^T H d) whatever the window's solution; a prior that appeared, or whose carried seam
+    pairs changed, infinite."""
+    rng = np.random.default_rng(0)
+    lay = Layout(("pelvis", "foot_l"), 5)
+    x = rng.normal(size=lay.n_x)
+    n_z = len(lay.step_idx(0)) + 6
+    A = rng.normal(size=(n_z, n_z))
+    H = A @ A.T + np.eye(n_z)
+    zb = rng.normal(size=n_z)
+    g = rng.normal(size=n_z)
+    d = 1e-3 * rng.normal(size=n_z)
+    old = ((zb, g, H), None, (), ())
+    assert prior_step(old, old, (lay, x), 5) == 0.0
+    moved = ((zb + d, g, H), None, (), ())
+    assert np.isclose(prior_step(old, moved, (lay, x), 5), np.sqrt(d @ H @ d), rtol=1e-8)
+    assert np.isclose(prior_step(old, moved, (lay, -x), 5), np.sqrt(d @ H @ d), rtol=1e-8)
+    # the departure side alone
+    assert np.isclose(prior_step((None, (zb, g, H), (), ()), (None, (zb + d, g, H), (), ()), (lay, x), 5),
+                      np.sqrt(d @ H @ d), rtol=1e-8)
+    assert prior_step((None, None, (), ()), old, (lay, x), 5) == np.inf
+    assert prior_step(old, ((zb, g, H), None, (("foot_l", 3),), ()), (lay, x), 5) == np.inf
+
+
+@pytest.mark.slow
+def test_sweeps_skip_the_windows_whose_priors_did_not_move(noise_free):
+    """``smoother_windows.resolve_tol``: a later sweep solves a window again only when its seam
+    priors moved by more than the tolerance since its last solve, and the sweeps stop when none
+    did. Every skipped window's step is within the tolerance, every solved one's beyond it;
+    the estimate is the one of the run that solves every window to well within the
+    tolerance's effect (on the noisy 30 s walk a step of 0.02 moved a window by ~1 mm)."""
+    sw = replace(SMALL, sweeps=6)
+    every = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=replace(sw, resolve_tol=0.0)))
+    nw = len(every.stats.extra["windows"])
+    assert every.converged and every.stats.extra["solves"] == nw + 5 * (nw - 1)
+    assert every.stats.extra["skipped_solves"] == 0
+    tol = 0.02
+    skip = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=replace(sw, resolve_tol=tol)))
+    ex = skip.stats.extra
+    assert skip.converged
+    assert ex["skipped_solves"] > 0 and ex["solves"] + ex["skipped_solves"] <= nw + 5 * (nw - 1)
+    assert ex["solves"] < every.stats.extra["solves"]
+    for sweep, w, step, moved in ex["resolves"]:
+        assert (step <= tol) == (moved is None), (sweep, w, step, moved)
+    assert any("skipped" in line for line in skip.log)
+    for seg in ("pelvis", "foot_l", "foot_r"):
+        d = np.linalg.norm(every.segments[seg].p_L - skip.segments[seg].p_L, axis=1)
+        assert d.max() < 1e-3, (seg, d.max())
+    with pytest.raises(InputError, match="resolve_tol"):
+        SmootherWindows(resolve_tol=-1.0)

@@ -355,6 +355,13 @@ class SmootherWindows:
     #: the whole recording; later sweeps refine the seams' linearisation points (1: one forward
     #: sweep, a fixed-lag smoother whose instants see ``overlap_s`` of future data only)
     sweeps: int = 3
+    #: a later sweep solves a window again only when its seam priors moved by more than this
+    #: since its last solve (``windowed.prior_step``: the change of the priors' gradient at the
+    #: window's solution, in the priors' information metric, i.e. standard deviations); the
+    #: sweeps end early when no window needed a solve, ``sweeps`` being their maximum.
+    #: 0: solve every window of every sweep (the behaviour before). Default from measurement:
+    #: docs/solver.md, "Sweeps that stop where they converged"
+    resolve_tol: float = 0.01
     #: a later sweep's solve of a window resumes from its previous solve: the same robust
     #: losses, stance-height Hessian and rejected GNSS epochs (one pass instead of the
     #: least-squares pass and the passes after it) from the previous solution ("on"), or
@@ -381,6 +388,9 @@ class SmootherWindows:
             raise InputError(f"smoother_windows.length_s must be positive, got {self.length_s}")
         if self.sweeps < 1:
             raise InputError(f"smoother_windows.sweeps must be >= 1, got {self.sweeps}")
+        if not (self.resolve_tol >= 0):
+            raise InputError(f"smoother_windows.resolve_tol must be >= 0 (0: solve every window of every sweep), "
+                             f"got {self.resolve_tol}")
         if not (0 < self.overlap_s < self.length_s):
             raise InputError(f"smoother_windows.overlap_s must be within (0, length_s = {self.length_s:g}), "
                              f"got {self.overlap_s}")

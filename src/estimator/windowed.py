@@ -144,24 +144,32 @@ def _keep_functionals(Lam, g, A0, n0, E):
     ``A0 d_0 = 0`` except the linear functionals ``k = E^T d_0`` (E: n0 x m), which are kept:
     d_0 = N zeta over the constraints' null space N, zeta = U (U^T U)^-1 k + N_2 eta with
     U = N^T E and N_2 the null space of U^T, then eta eliminated (Schur complement).
-    Returns the information and gradient over (the remaining variables, k)."""
+    Returns the information and gradient over (the remaining variables, k).
+
+    The change of variables d = M (eta, rest, k) touches d_0 only (M = [[Be, 0, Bk], [0, I, 0]]),
+    so its products are formed by blocks, never with M's identity part (the dense form
+    ``M^T Lam M`` cost ~3x the arithmetic at the seam priors' ~200 columns; the same matrix
+    to round-off, tests/test_windowed.py)."""
     N = null_space(A0, n0)
-    n = Lam.shape[0]
-    if E.shape[1] == 0:
-        M = np.zeros((n, N.shape[1] + n - n0))
-        M[:n0, : N.shape[1]] = N
-        M[n0:, N.shape[1]:] = np.eye(n - n0)
-        return marginal_information(M.T @ Lam @ M, np.zeros((0, N.shape[1])), N.shape[1], g=M.T @ g)
+    if E.shape[1] == 0:  # the constrained marginal itself
+        return marginal_information(Lam, A0, n0, g=g)
     U = N.T @ E
     Bk = N @ U @ np.linalg.inv(U.T @ U)
     N2 = null_space(U.T, U.shape[0])
-    Be = N @ N2
-    ne, nk, nr = Be.shape[1], E.shape[1], n - n0
-    M = np.zeros((n, ne + nr + nk))
-    M[:n0, :ne] = Be
-    M[n0:, ne : ne + nr] = np.eye(nr)
-    M[:n0, ne + nr :] = Bk
-    return marginal_information(M.T @ Lam @ M, np.zeros((0, ne)), ne, g=M.T @ g)
+    B = np.hstack([N @ N2, Bk])  # d_0 = B (eta, k)
+    ne, nk, nr = N2.shape[1], E.shape[1], Lam.shape[0] - n0
+    LB = Lam[:n0, :n0] @ B
+    BLB = B.T @ LB
+    BLr = B.T @ Lam[:n0, n0:]
+    Mt = np.empty((ne + nr + nk, ne + nr + nk))
+    e, r, k = np.s_[:ne], np.s_[ne : ne + nr], np.s_[ne + nr :]
+    Mt[e, e], Mt[e, k], Mt[k, e], Mt[k, k] = BLB[:ne, :ne], BLB[:ne, ne:], BLB[ne:, :ne], BLB[ne:, ne:]
+    Mt[e, r], Mt[k, r] = BLr[:ne], BLr[ne:]
+    Mt[r, e], Mt[r, k] = BLr[:ne].T, BLr[ne:].T
+    Mt[r, r] = Lam[n0:, n0:]
+    gb = B.T @ g[:n0]
+    gt = np.concatenate([gb[:ne], g[n0:], gb[ne:]])
+    return marginal_information(Mt, np.zeros((0, ne)), ne, g=gt)
 
 
 def marginalize_span(problem, x: np.ndarray, p: np.ndarray, n_elim: int, first_window: bool, reverse: bool = False,
@@ -354,7 +362,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     arrival_heights: list = [()] * nw  # each window's pairs across its first instant
     departure_heights: list = [()] * nw  # ... and across its last
 
-    def solve(w, arrival, departure, warm, label):
+    def solve(w, arrival, departure, warm, label, step=None):
         s, e = bounds[w]
         t0 = time.perf_counter()
         q0 = None
@@ -388,7 +396,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             st = est_w.stats
             print(f"smoother: {label + ' ' if label else ''}window {w + 1}/{nw} [{pre.t_s[s] - pre.t_s[0]:.0f}, {pre.t_s[e - 1] - pre.t_s[0]:.0f}] s  "
                   f"{st.iterations} iterations  {st.status}  {time.perf_counter() - t0:.1f} s  "
-                  f"(eta {el / done[0] * (n_solves - done[0]):.0f} s)", file=sys.stderr, flush=True)
+                  f"(eta {el / done[0] * (n_solves - done[0]):.0f} s)"
+                  + (f"  prior step {step:.2g}" if step is not None else ""), file=sys.stderr, flush=True)
         return est_w, keep
 
     def resume_from(w):
@@ -427,17 +436,46 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     # every factor is in exactly one of a window's own terms, its forward prior or its backward
     # prior; each solve then updates the priors it gives its two neighbours
     departures: list = [None] * nw
+    # what each window was last solved with (its two priors and their seam pairs), to tell
+    # whether a later sweep needs to solve it again (``smoother_windows.resolve_tol``)
+    solved_with: list = [None] * nw
+    tol = wc.resolve_tol
+    skipped = 0
+    steps: list[float] = []  # the prior step of every later sweep's window, solved or skipped
+    resolves: list = []  # [sweep, window, prior step, largest sensor position change of its solve (None: skipped)]
+    sweeps_run = 0
     for sweep in range(sweeps):
         fwd = sweep % 2 == 0
         order = list(range(nw)) if fwd else list(range(nw - 2, -1, -1))
         if fwd and sweep > 0:
             order = order[1:]  # window 0 was just solved by the backward sweep
         label = ("forward" if fwd else "backward") + (f" {sweep + 1}" if sweeps > 2 else "") if sweeps > 1 else ""
+        # a window skipped in the next sweep hands on the priors of its solve in this one, so
+        # a middle sweep gives both neighbours theirs (the last sweep needs neither extra one)
+        both = sweep > 0 and sweep + 1 < sweeps
+        n_solved = 0
         for w in order:
+            stepped = sweep > 0 and solved_with[w] is not None
+            if stepped:
+                step = prior_step(solved_with[w], (arrivals[w], departures[w], arrival_heights[w],
+                                                   departure_heights[w]), sols[w], bounds[w][1] - bounds[w][0])
+                steps.append(step)
+                if step <= tol:
+                    resolves.append([sweep, w, step, None])
+                    skipped += 1
+                    if progress:
+                        print(f"smoother: {label + ' ' if label else ''}window {w + 1}/{nw} skipped: its priors "
+                              f"moved by {step:.2g} (<= smoother_windows.resolve_tol {tol:g}) since its last solve",
+                              file=sys.stderr, flush=True)
+                    continue
             warm = warm_forward(w) if sols[w] is None else (
                 lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0))
             cached = _cached_keys()
-            est_w, keep = solve(w, arrivals[w], departures[w], warm, label)
+            solved_with[w] = (arrivals[w], departures[w], arrival_heights[w], departure_heights[w])
+            est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None)
+            n_solved += 1
+            if stepped:
+                resolves.append([sweep, w, steps[-1], _position_change(sols[w], (keep["problem"].layout, keep["x"]))])
             sols[w] = (keep["problem"].layout, keep["x"])
             resumes[w] = keep.get("resume")
             final_stats[w] = est_w.stats
@@ -445,23 +483,64 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             if sweep == 0 and not est_w.stats.converged:
                 forward_bad.append(w)
             _forget(cached)
-            if w + 1 < nw and (fwd or w == 0):
+            if w + 1 < nw and (fwd or w == 0 or both):
                 arrivals[w + 1], dropped, arrival_heights[w + 1] = marginalize_span(
                     keep["problem"], keep["x"], keep["p"], bounds[w + 1][0] - bounds[w][0], first_window=w == 0,
                     heights=(bounds[w][0], reps, bounds[w + 1]) if carry else None)
                 dropped_total += dropped if sweep == 0 else 0
             # a backward sweep hands its next window the prior at once; the forward sweep's last
             # window starts the next backward sweep
-            if w > 0 and (not fwd or (w == nw - 1 and sweep + 1 < sweeps)):
+            if w > 0 and (not fwd or (w == nw - 1 and sweep + 1 < sweeps) or both):
                 departures[w - 1], dropped, departure_heights[w - 1] = marginalize_span(
                     keep["problem"], keep["x"], keep["p"], bounds[w][1] - bounds[w - 1][1], first_window=False,
                     reverse=True, heights=(bounds[w][0], reps, bounds[w - 1]) if carry else None)
+        sweeps_run += 1
+        if n_solved == 0:
+            break  # no window's priors moved: the sweeps have converged
     bad = [(w, st.status) for w, st in enumerate(final_stats) if not st.converged]
     pieces = _pieces(bounds, sols, K1)
     # an epoch rejected by the window that outputs it
     rej = [r[(r >= a) & (r < b)] for r, (a, b, *_rest) in zip(rejected.values(), pieces)]
     return _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, final_stats, bad, rej, dropped_total,
-                   bounds, t_start, session, state["est"], sweeps, forward_bad, every)
+                   bounds, t_start, session, state["est"], sweeps_run, forward_bad, every,
+                   {"skipped_solves": skipped, "prior_steps": [float(v) for v in steps], "resolve_tol": tol,
+                    "sweeps_max": sweeps, "resolves": resolves})
+
+
+def _position_change(a, b) -> float:
+    """The largest change of a sensor's position (m) between two solutions (layout, x) of one window."""
+    sa, sb = a[0].unpack(a[1]), b[0].unpack(b[1])
+    return float(max(np.linalg.norm(sa[sn]["p"] - sb[sn]["p"], axis=1).max() for sn in a[0].sensors))
+
+
+def prior_step(old, new, sol, n_inst: int) -> float:
+    """How far a window's seam priors moved since it was solved: ``old`` and ``new`` are
+    ``(arrival, departure, arrival seam pairs, departure seam pairs)``, ``sol`` its (layout, x)
+    from that solve. Per prior, the change of its gradient at the window's solution, Delta =
+    grad_new(z) - grad_old(z) (z the prior's variables there: the end instant's states, the
+    biases, the carried seam heights), measured in the new prior's information metric:
+    sqrt(Delta^T H^+ Delta), the Mahalanobis length of the step the change asks of those
+    variables, dimensionless (standard deviations). The window's optimum moves by no more than
+    that in its own information metric (its information on z is at least the prior's). The
+    larger of the two priors; infinite when a prior appeared or its seam pairs changed."""
+    layout, x = sol
+    out = 0.0
+    for side, (po, pn, ho, hn) in enumerate(((old[0], new[0], old[2], new[2]), (old[1], new[1], old[3], new[3]))):
+        if pn is po:
+            continue
+        if pn is None or po is None or tuple(ho) != tuple(hn) or len(pn[0]) != len(po[0]):
+            return float("inf")
+        k = 0 if side == 0 else n_inst - 1
+        name = "arrival_height" if side == 0 else "departure_height"
+        tail = layout.idx_extra(name) if hn and layout.has_extra(name) else np.zeros(0, dtype=np.int64)
+        iz = np.concatenate([layout.step_idx(k), np.concatenate([layout.idx(sn, "ba") for sn in layout.sensors]), tail])
+        if len(iz) != len(pn[0]):
+            return float("inf")
+        z = x[iz]
+        (zo, go, Ho), (zn, gn, Hn) = po, pn
+        d = (Hn @ (z - zn) + gn) - (Ho @ (z - zo) + go)
+        out = max(out, float(np.sqrt(max(d @ psd_pinv(0.5 * (Hn + Hn.T)) @ d, 0.0))))
+    return out
 
 
 def _stance_reps(pre, sensor_segments) -> dict[str, np.ndarray]:
@@ -555,7 +634,7 @@ def _stitched_x(pieces, n_inst, sensors, instant_extras):
 
 
 def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_w, bad, rejected, dropped, bounds,
-            t_start, session, est_last, sweeps, forward_bad, every) -> Estimate:
+            t_start, session, est_last, sweeps, forward_bad, every, skip=None) -> Estimate:
     from gnssmocap.estimator.spec import make_spec
 
     sensors = tuple(sensor_segments)
@@ -577,6 +656,12 @@ def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_
         pre.log.append(f"smoother: {len(forward_bad)} window(s) did not converge in the first sweep "
                        f"(first: window {forward_bad[0] + 1}); later sweeps solved them again")
     stats.extra["sweeps"] = sweeps
+    if skip is not None:
+        stats.extra.update(skip)
+        if skip["skipped_solves"] or sweeps < skip["sweeps_max"]:
+            pre.log.append(f"smoother: {skip['skipped_solves']} window solve(s) of the later sweeps skipped (their seam "
+                           f"priors moved by <= smoother_windows.resolve_tol = {skip['resolve_tol']:g} since their last "
+                           f"solve); {sweeps} of at most {skip['sweeps_max']} sweep(s)")
     jv, jh = seam_jumps(pieces, sensors)
     stats.extra["seam_jump_v_m"] = [float(v) for v in jv]
     stats.extra["seam_jump_h_m"] = [float(v) for v in jh]
