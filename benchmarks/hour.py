@@ -8,7 +8,8 @@ simulate --scenario S --duration D --seed N`` when absent; ~1.4 GB per hour, so 
 the repository), then one child ``nice -n 10 /usr/bin/time -v gnssmocap estimate SESSION -o
 RESULT [--set ...]`` (the default configuration unless ``--set``), its stderr in
 ``DIR/<scenario><duration>.log``. From that log: the wall time, CPU (user + system) and peak RSS
-of ``/usr/bin/time``, the window solves (one progress line each: iterations, status, seconds);
+of ``/usr/bin/time``, the window solves (one progress line each: iterations, status, seconds,
+a later sweep's prior step) and the later sweeps' skipped solves (``smoother_windows.resolve_tol``);
 from the result file against the session's truth: the metrics of docs/metrics.md.
 ``--parse-only`` reads the logs and results of runs already made with the same command (the
 runs take up to an hour each on a loaded 2-core machine) instead of running them again.
@@ -30,6 +31,9 @@ from pathlib import Path
 
 _WINDOW = re.compile(r"^smoother: (?:(?P<label>[a-z]+(?: \d+)?) )?window (?P<w>\d+)/(?P<nw>\d+) \[(?P<a>[\d.]+), "
                      r"(?P<b>[\d.]+)\] s  (?P<it>\d+) iterations  (?P<status>\S+)  (?P<sec>[\d.]+) s")
+_SKIP = re.compile(r"^smoother: (?:(?P<label>[a-z]+(?: \d+)?) )?window (?P<w>\d+)/(?P<nw>\d+) skipped: its priors "
+                   r"moved by (?P<step>\S+) ")
+_STEP = re.compile(r"prior step (?P<step>\S+)$")
 _TIME = {"User time (seconds)": "user_s", "System time (seconds)": "sys_s",
          "Maximum resident set size (kbytes)": "max_rss_kb", "Exit status": "exit_status",
          "Elapsed (wall clock) time (h:mm:ss or m:ss)": "wall"}
@@ -47,18 +51,25 @@ def parse_log(text: str) -> dict:
     """Window solves and /usr/bin/time's figures from a run's stderr (progress lines and
     IPOPT's per-iteration lines may share a line through carriage returns)."""
     solves = []
+    skipped = []
     timing: dict = {}
     for line in text.replace("\r", "\n").splitlines():
         m = _WINDOW.match(line.strip())
         if m:
+            st = _STEP.search(line.strip())
             solves.append({"sweep": m["label"] or "", "window": int(m["w"]), "windows": int(m["nw"]),
                            "span_s": [float(m["a"]), float(m["b"])], "iterations": int(m["it"]),
-                           "status": m["status"], "seconds": float(m["sec"])})
+                           "status": m["status"], "seconds": float(m["sec"]),
+                           "prior_step": float(st["step"]) if st else None})
+            continue
+        m = _SKIP.match(line.strip())
+        if m:  # a later sweep's window whose seam priors had not moved (smoother_windows.resolve_tol)
+            skipped.append({"sweep": m["label"] or "", "window": int(m["w"]), "prior_step": float(m["step"])})
             continue
         key, _, val = line.strip().partition(": ")
         if key in _TIME:
             timing[_TIME[key]] = _seconds(val) if key.startswith("Elapsed") else float(val)
-    out: dict = {"solves": solves, **timing}
+    out: dict = {"solves": solves, "skipped": skipped, "n_skipped": len(skipped), **timing}
     if "user_s" in timing:
         out["cpu_s"] = timing["user_s"] + timing["sys_s"]
     if "max_rss_kb" in timing:
@@ -136,14 +147,14 @@ def main() -> None:
         print(json.dumps({k: v for k, v in row.items() if k != "solves"}), flush=True)
     load = os.getloadavg()[0]
     (out / "hour.json").write_text(json.dumps({"load_at_start": load_start, "load_at_end": load, "rows": rows}, indent=1))
-    lines = ["| session | windows / solves done (last) | wall | CPU (user+sys) | peak RSS | s per solve (median, wall) | "
+    lines = ["| session | windows / solves done (last) / skipped | wall | CPU (user+sys) | peak RSS | s per solve (median, wall) | "
              "iterations per solve: median / max (first sweep median, later median) | all converged | "
              "pelvis RMSE h / v | knee flex RMSE |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['scenario']} {r['duration_s']:g} s seed {r['seed']} | {r.get('windows', '-')} / {r.get('n_solves', '-')} "
-            f"({r.get('last_sweep', '')} {r.get('last_span_s', '')}) | "
+            f"({r.get('last_sweep', '')} {r.get('last_span_s', '')}) / {r.get('n_skipped', 0)} | "
             f"{_f(r.get('wall'), '.0f')} s | {_f(r.get('cpu_s'), '.0f')} s | {_f(r.get('peak_rss_gb'), '.2f')} GB | "
             f"{_f(r.get('solve_wall_median_s'), '.0f')} s | "
             f"{r.get('iterations_median', '-')} / {r.get('iterations_max', '-')} ({r.get('first_sweep_iterations_median', '-')}, "

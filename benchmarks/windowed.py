@@ -1,14 +1,15 @@
 """The windowed smoother against the full-horizon solve, and the full solve's memory by stage.
 
     python benchmarks/windowed.py [--duration 30] [--seed 5] [--length 12] [--overlap 5] [--sweeps 1,2,3]
-        [--scenario walking] [--seam-heights carried,dropped]
+        [--scenario walking] [--seam-heights carried,dropped] [--resolve-tol 0,0.01]
     python benchmarks/windowed.py --memory [--horizons 40,80,160]
     python benchmarks/windowed.py --profile SESSION.h5 [--set smoother_windows.above_s=300 ...]
 
 Compare (``windowed.json`` / ``windowed.md``): one simulated walking session estimated in-process
 with ``smoother_windows.above_s = 0`` (the full solve) and with windows of ``--length`` /
-``--overlap`` s for each sweep count and each ``--seam-heights`` form
-(``smoother_windows.seam_heights``); the pelvis segment origin's difference from the full solve
+``--overlap`` s for each sweep count (the maximum: ``smoother_windows.sweeps``), each
+``--seam-heights`` form (``smoother_windows.seam_heights``) and each ``--resolve-tol``
+(``smoother_windows.resolve_tol``: the solves done and skipped are in the table); the pelvis segment origin's difference from the full solve
 (RMS and max over all instants, horizontal and vertical), the feet's, the largest seam jumps
 (``solver.extra``), each run's error against the truth (docs/metrics.md), wall and CPU time and
 iterations, all from the same run.
@@ -25,6 +26,7 @@ their iterations, seam priors, stitching). Nothing here is asserted.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -166,33 +168,37 @@ def compare(a, out: Path, tmp: Path) -> None:
 
     full, row = run("full", SmootherWindows(above_s=0.0))
     rows = [row]
-    for form in a.seam_heights:
-        for n in a.sweeps:
-            e, row = run(f"windows-{n}-{form}", SmootherWindows(above_s=1.0, length_s=a.length, overlap_s=a.overlap,
-                                                                sweeps=n, seam_heights=form))
-            dd = full.segments["pelvis"].p_L - e.segments["pelvis"].p_L
-            d = np.linalg.norm(dd, axis=1)
-            dh, dv = np.linalg.norm(dd[:, :2], axis=1), np.abs(dd[:, 2])
-            row.update(sweeps=n, seam_heights=form, windows=len(e.stats.extra["windows"]), diff_rms_m=rms(d),
-                       diff_max_m=float(d.max()), diff_h_rms_m=rms(dh), diff_h_max_m=float(dh.max()),
-                       diff_v_rms_m=rms(dv), diff_v_max_m=float(dv.max()),
-                       seam_jump_v_m=max(e.stats.extra.get("seam_jump_v_m") or [float("nan")]),
-                       seam_jump_h_m=max(e.stats.extra.get("seam_jump_h_m") or [float("nan")]))
-            for foot in ("foot_l", "foot_r"):
-                if foot in e.segments:
-                    row[f"diff_{foot}_rms_m"] = rms(np.linalg.norm(full.segments[foot].p_L - e.segments[foot].p_L, axis=1))
-            rows.append(row)
-            print(row, flush=True)
+    for form, n, tol in [(f, n, t) for f in a.seam_heights for n in a.sweeps for t in a.resolve_tol]:
+        sw = SmootherWindows(above_s=1.0, length_s=a.length, overlap_s=a.overlap, sweeps=n, seam_heights=form)
+        if tol is not None:
+            sw = dataclasses.replace(sw, resolve_tol=tol)
+        e, row = run(f"windows-{n}-{form}-tol{sw.resolve_tol:g}", sw)
+        dd = full.segments["pelvis"].p_L - e.segments["pelvis"].p_L
+        d = np.linalg.norm(dd, axis=1)
+        dh, dv = np.linalg.norm(dd[:, :2], axis=1), np.abs(dd[:, 2])
+        row.update(sweeps=n, seam_heights=form, windows=len(e.stats.extra["windows"]), diff_rms_m=rms(d),
+                   resolve_tol=sw.resolve_tol, solves=e.stats.extra.get("solves"),
+                   skipped=e.stats.extra.get("skipped_solves"), sweeps_run=e.stats.extra.get("sweeps"),
+                   diff_max_m=float(d.max()), diff_h_rms_m=rms(dh), diff_h_max_m=float(dh.max()),
+                   diff_v_rms_m=rms(dv), diff_v_max_m=float(dv.max()),
+                   seam_jump_v_m=max(e.stats.extra.get("seam_jump_v_m") or [float("nan")]),
+                   seam_jump_h_m=max(e.stats.extra.get("seam_jump_h_m") or [float("nan")]))
+        for foot in ("foot_l", "foot_r"):
+            if foot in e.segments:
+                row[f"diff_{foot}_rms_m"] = rms(np.linalg.norm(full.segments[foot].p_L - e.segments[foot].p_L, axis=1))
+        rows.append(row)
+        print(row, flush=True)
     meta = {"scenario": a.scenario, "duration_s": a.duration, "seed": a.seed, "length_s": a.length,
             "overlap_s": a.overlap}
     (out / "windowed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     nan = float("nan")
     lines = [f"{a.scenario} {a.duration:g} s, seed {a.seed}, windows {a.length:g} s / overlap {a.overlap:g} s", "",
-             "| run | sweeps | windows | pelvis diff horizontal RMS / max m | vertical RMS / max m | feet RMS m | "
+             "| run | sweeps (run) | windows | solves / skipped | pelvis diff horizontal RMS / max m | vertical RMS / max m | feet RMS m | "
              "seam jump v / h m | pelvis RMSE h / v m | iterations | CPU s | wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['label']} | {r.get('sweeps', '-')} | {r.get('windows', '-')} | "
+        lines.append(f"| {r['label']} | {r.get('sweeps', '-')} ({r.get('sweeps_run', '-')}) | {r.get('windows', '-')} | "
+                     f"{r.get('solves', 1)} / {r.get('skipped', '-')} | "
                      f"{r.get('diff_h_rms_m', nan):.4f} / {r.get('diff_h_max_m', nan):.4f} | "
                      f"{r.get('diff_v_rms_m', nan):.4f} / {r.get('diff_v_max_m', nan):.4f} | "
                      f"{r.get('diff_foot_l_rms_m', nan):.4f}, {r.get('diff_foot_r_rms_m', nan):.4f} | "
@@ -214,12 +220,15 @@ def main() -> None:
     ap.add_argument("--sweeps", default="1,2,3")
     ap.add_argument("--scenario", default="walking", choices=("walking", "biking"))
     ap.add_argument("--seam-heights", default="carried", help="smoother_windows.seam_heights forms, e.g. carried,dropped")
+    ap.add_argument("--resolve-tol", default="", help="smoother_windows.resolve_tol values, e.g. 0,0.01 "
+                    "(default: the configuration's)")
     ap.add_argument("--profile", metavar="SESSION", help="where a windowed estimate's time goes, on this session")
     ap.add_argument("--set", action="append", help="a configuration override (with --profile), e.g. "
                     "smoother_windows.above_s=300")
     a = ap.parse_args()
     a.sweeps = [int(x) for x in a.sweeps.split(",")]
     a.seam_heights = a.seam_heights.split(",")
+    a.resolve_tol = [float(x) for x in a.resolve_tol.split(",")] if a.resolve_tol else [None]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as td:
