@@ -62,6 +62,16 @@ from gnssmocap.estimator.elimination import StepLinearization, error_map, margin
 from gnssmocap.estimator.solve import SolveStats
 
 
+#: a later sweep skips a window only when it can hand on the priors of the window's latest
+#: solve, in the sweep's direction (formed after every solve) and against it (formed only for
+#: that: a seam prior costs ~4-6 s at 120 s windows). A middle sweep's solve forms the second
+#: one when it moved the window by at most this (largest sensor position change, m): a solve
+#: that moved its window more moves its neighbours' priors too, so they, and then this window,
+#: are solved again in the next sweep anyway (measured: docs/solver.md, "Sweeps that stop where
+#: they converged"); a window whose second prior is missing is solved again, never skipped
+EAGER_PRIOR_MOVE_M = 0.01
+
+
 def use_windows(cfg, n_inst: int, T_s: float) -> bool:
     """Whether a smoother over ``n_inst`` instants of ``T_s`` is solved in windows."""
     w = cfg.smoother_windows
@@ -444,15 +454,15 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     steps: list[float] = []  # the prior step of every later sweep's window, solved or skipped
     resolves: list = []  # [sweep, window, prior step, largest sensor position change of its solve (None: skipped)]
     sweeps_run = 0
+    n_solves_w = [0] * nw  # solves of each window so far
+    # {forward: [the solve of window w - 1 that window w's arrival prior is from], backward: [... w + 1 ... departure]}
+    given = {True: [-1] * nw, False: [-1] * nw}
     for sweep in range(sweeps):
         fwd = sweep % 2 == 0
         order = list(range(nw)) if fwd else list(range(nw - 2, -1, -1))
         if fwd and sweep > 0:
             order = order[1:]  # window 0 was just solved by the backward sweep
         label = ("forward" if fwd else "backward") + (f" {sweep + 1}" if sweeps > 2 else "") if sweeps > 1 else ""
-        # a window skipped in the next sweep hands on the priors of its solve in this one, so
-        # a middle sweep gives both neighbours theirs (the last sweep needs neither extra one)
-        both = sweep > 0 and sweep + 1 < sweeps
         n_solved = 0
         for w in order:
             stepped = sweep > 0 and solved_with[w] is not None
@@ -460,7 +470,11 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 step = prior_step(solved_with[w], (arrivals[w], departures[w], arrival_heights[w],
                                                    departure_heights[w]), sols[w], bounds[w][1] - bounds[w][0])
                 steps.append(step)
-                if step <= tol:
+                # a skipped window hands on the prior of its latest solve: only when that one is
+                # there (``EAGER_PRIOR_MOVE_M``), else it is solved again
+                nb = w + 1 if fwd else w - 1
+                current = not 0 <= nb < nw or given[fwd][nb] == n_solves_w[w]
+                if step <= tol and current:
                     resolves.append([sweep, w, step, None])
                     skipped += 1
                     if progress:
@@ -474,9 +488,15 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             solved_with[w] = (arrivals[w], departures[w], arrival_heights[w], departure_heights[w])
             est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None)
             n_solved += 1
+            n_solves_w[w] += 1
+            moved = _position_change(sols[w], (keep["problem"].layout, keep["x"])) if sols[w] is not None else np.inf
             if stepped:
-                resolves.append([sweep, w, steps[-1], _position_change(sols[w], (keep["problem"].layout, keep["x"]))])
+                resolves.append([sweep, w, steps[-1], moved])
             sols[w] = (keep["problem"].layout, keep["x"])
+            # a later sweep may skip this window only if it can hand on this solve's priors in
+            # both directions: the one against the sweep is formed now too when the solve moved
+            # the window so little that its neighbours may not move either (``EAGER_PRIOR_MOVE_M``)
+            both = tol > 0 and sweep + 1 < sweeps and moved <= EAGER_PRIOR_MOVE_M
             resumes[w] = keep.get("resume")
             final_stats[w] = est_w.stats
             rejected[w] = np.asarray(keep["rejected_k"]) + bounds[w][0]
@@ -487,6 +507,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 arrivals[w + 1], dropped, arrival_heights[w + 1] = marginalize_span(
                     keep["problem"], keep["x"], keep["p"], bounds[w + 1][0] - bounds[w][0], first_window=w == 0,
                     heights=(bounds[w][0], reps, bounds[w + 1]) if carry else None)
+                given[True][w + 1] = n_solves_w[w]
                 dropped_total += dropped if sweep == 0 else 0
             # a backward sweep hands its next window the prior at once; the forward sweep's last
             # window starts the next backward sweep
@@ -494,6 +515,7 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 departures[w - 1], dropped, departure_heights[w - 1] = marginalize_span(
                     keep["problem"], keep["x"], keep["p"], bounds[w][1] - bounds[w - 1][1], first_window=False,
                     reverse=True, heights=(bounds[w][0], reps, bounds[w - 1]) if carry else None)
+                given[False][w - 1] = n_solves_w[w]
         sweeps_run += 1
         if n_solved == 0:
             break  # no window's priors moved: the sweeps have converged
