@@ -1,7 +1,7 @@
 """The windowed smoother: seams that carry the past exactly (on consistent data the windows
 reproduce the full solve), the batched seam elimination against the per-instant reference
 (tests/reference_elimination.py),
-honest non-convergence, and the refusals."""
+honest non-convergence, the later sweeps' skipped windows (``resolve_tol``), and the refusals."""
 
 from dataclasses import replace
 

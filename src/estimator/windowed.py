@@ -21,6 +21,9 @@ seen all the data through its prior). Same Estimate, same result file.
 A later sweep's solve of a window resumes from that window's previous solve
 (``smoother_windows.resume``): its solution as the start, its passes' decisions (robust losses,
 stance-height Hessian, rejected GNSS epochs) kept, so it is one pass (``run_smoother(resume=)``).
+It is solved only when its seam priors moved since its last solve by more than
+``smoother_windows.resolve_tol`` (``prior_step``: the priors' gradient change at its solution in
+their information metric), and the sweeps end when a sweep solved none (``sweeps`` the most).
 
 The seam's stance heights (``smoother_windows.seam_heights = "carried"``): the stance-height
 prior's pairs (a foot's sensor height at one stance against its previous stance's) reach over
