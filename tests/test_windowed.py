@@ -437,3 +437,33 @@ def test_sweeps_skip_the_windows_whose_priors_did_not_move(noise_free):
         assert d.max() < 1e-3, (seg, d.max())
     with pytest.raises(InputError, match="resolve_tol"):
         SmootherWindows(resolve_tol=-1.0)
+
+
+@pytest.mark.slow
+def test_seam_prior_by_blocks_equals_the_dense_chain(noise_free, monkeypatch):
+    """A whole seam prior (every instant of the span eliminated, stance heights carried) with
+    the kept-functionals marginal by blocks equals the one with the dense change of variables
+    (the former form) to round-off: information, gradient, linearisation point, seam pairs."""
+    from gnssmocap.estimator import windowed as W
+
+    calls = []
+    real = W.marginalize_span
+
+    def spy(*a, **k):
+        calls.append((a, k))
+        return real(*a, **k)
+
+    monkeypatch.setattr(W, "marginalize_span", spy)
+    api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=replace(SMALL, sweeps=2)))
+    monkeypatch.setattr(W, "marginalize_span", real)
+    assert any(k.get("reverse") for _, k in calls) and any(not k.get("reverse") for _, k in calls)
+    for a, k in calls:
+        new = real(*a, **k)
+        monkeypatch.setattr(W, "_keep_functionals", _keep_functionals_dense)
+        old = real(*a, **k)
+        monkeypatch.undo()
+        (zn, gn, Hn), (zo, go, Ho) = new[0], old[0]
+        assert new[1:] == old[1:]
+        np.testing.assert_array_equal(zn, zo)
+        assert np.abs(Hn - Ho).max() <= 1e-9 * np.abs(Ho).max()
+        assert np.abs(gn - go).max() <= 1e-9 * max(np.abs(go).max(), 1e-300)

@@ -58,7 +58,6 @@ import numpy as np
 from gnssmocap.errors import InputError
 from gnssmocap.estimator import interrupt
 from gnssmocap.estimator.estimate import Estimate, make_estimate, run_smoother
-import scipy.linalg
 
 from gnssmocap.estimator.assembly import irls_weight
 from gnssmocap.estimator.elimination import StepLinearization, error_map, marginal_information, null_space, psd_pinv
@@ -233,6 +232,8 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
             slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
     n0 = lin.n0
     near, far = (1, 0) if not reverse else (0, 1)  # the pair's end at the eliminated instant, its other end
+    zi_all = np.r_[0:S, 2 * S : lin.n_cols]  # (x_j, ba) among the x-space columns
+    ti_all = np.r_[0:n0, 2 * n0 : lin.n_tan]  # ... among the tangent columns
     for j in order_j:
         i = j - 1 if reverse else j + 1
         Lam, grad, A = lin.information(j, None)
@@ -244,8 +245,7 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
         if prior is not None:
             zb, gp, Hp = prior
             T = lin._tangent(j, i)
-            zi = np.r_[0:S, 2 * S : lin.n_cols]
-            ti = np.r_[0:n0, 2 * n0 : nt]
+            zi, ti = zi_all, ti_all
             Tz = np.zeros((len(zi) + K, len(ti) + K))
             Tz[: len(zi), : len(ti)] = T[np.ix_(zi, ti)]
             Tz[len(zi) :, len(ti) :] = np.eye(K)
@@ -280,7 +280,10 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
         Lm, gm = _keep_functionals(Le[np.ix_(perm, perm)], ge[perm], A0, len(el), E)
         slots = [slots[c] for c in keep_old] + [(f, k, v) for f, k, v, _ in opening]
         z_bar = np.concatenate([x[L.step_idx(i)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
-        Pm = scipy.linalg.block_diag(error_map(z_bar[: S + n_ba], lin.ns, L.extra_step), np.eye(len(slots)))
+        P0 = error_map(z_bar[: S + n_ba], lin.ns, L.extra_step)
+        Pm = np.zeros((P0.shape[0] + len(slots), P0.shape[1] + len(slots)))  # block_diag(P0, I)
+        Pm[: P0.shape[0], : P0.shape[1]] = P0
+        Pm[P0.shape[0] :, P0.shape[1] :] = np.eye(len(slots))
         prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
     # the slots open at the seam: the receiving window's pairs across it, or (a pair that does
     # not reach into that window, a foot without a further stance) marginalised out
