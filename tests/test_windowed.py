@@ -15,7 +15,8 @@ from gnssmocap.estimator.elimination import StepLinearization, null_space
 from gnssmocap.estimator.config import Calibrate, EstimatorConfig, SmootherWindows, SolverOptions
 from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.layout import Layout
-from gnssmocap.estimator.windowed import marginalize_span, prior_step, slice_preprocessed, use_windows, window_bounds
+from gnssmocap.estimator.windowed import (last_sweep_move, marginalize_span, prior_step, slice_preprocessed, use_windows,
+                                         window_bounds)
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.sim import SimConfig, simulate
 from reference_elimination import covariance_at as reference_covariance_at
@@ -85,6 +86,22 @@ def test_windows_on_consistent_data_reproduce_the_full_solve(noise_free):
     win.stats.extra["seam_jump_v_m"] = [0.0, 0.5 * cfg.consistency.seam_jump_max_m]
     E.check_consistency(win, pre, cfg)
     assert not win.suspect
+    # sweeps that still move a window beyond consistency.sweep_move_max_m: suspect, and why
+    if SMALL.sweeps > 1:
+        assert 0 <= win.stats.extra["last_sweep_move_m"] < 0.01
+    win.stats.extra["last_sweep_move_m"] = 1.5 * cfg.consistency.sweep_move_max_m
+    E.check_consistency(win, pre, cfg)
+    assert win.suspect and "had not settled" in win.suspect_reason
+    win.stats.extra["last_sweep_move_m"] = 0.5 * cfg.consistency.sweep_move_max_m
+    E.check_consistency(win, pre, cfg)
+    assert not win.suspect
+
+
+def test_last_sweep_move_is_the_last_sweeps_largest_solved_change():
+    resolves = [[1, 0, 5.0, 0.4], [1, 1, 3.0, 0.2], [2, 1, 0.5, 0.03], [2, 0, 0.001, None], [2, 2, 0.7, 0.05]]
+    assert last_sweep_move(resolves, 3) == 0.05  # sweep index 2; the skipped window counts as no change
+    assert last_sweep_move(resolves, 2) == 0.4
+    assert last_sweep_move([[1, 0, 0.001, None]], 2) == 0.0  # every window skipped: settled
 
 
 def test_batched_seam_elimination_equals_the_filter_chain(noise_free):

@@ -25,7 +25,9 @@ recomputed at the estimated trajectory, in numpy, from the same models as the MA
 - the largest constraint violation of the solve;
 - the windowed smoother (``estimator.windowed``): the largest vertical jump of a sensor's
   position at an output seam between the two windows' solutions (``seam_jump_v_m``), where a
-  window whose height level the seam prior did not carry steps off its neighbour.
+  window whose height level the seam prior did not carry steps off its neighbour; and the
+  largest change the last sweep's solves made to a window (``last_sweep_move_m``): sweeps that
+  still move a window by decimetres have not reached their fixed point (the full solve's).
 
 Under the model every whitened residual has unit variance, so each mean square per dof is
 expected to be about 1 (less for a smoother, which fits the data it is judged on). A result
@@ -72,6 +74,11 @@ class ConsistencyConfig:
     seam_jump_max_m: the windowed smoother's largest vertical step at a seam between two
         windows (m). Default 0.1 (docs/solver.md, "Hour-long sessions": with the stance heights
         carried 1.5 mm-3.4 cm on 240 s walks; the pairs dropped, the level stepped 0.5-0.7 m).
+    sweep_move_max_m: the windowed smoother's largest change of a sensor's position made by
+        its last sweep's window solves (m). Default 0.1, the seam limit's size: the last step of
+        the sweeps' block Gauss-Seidel bounds its distance from the fixed point from below only,
+        and on a 600 s walk the third sweep still moved windows by up to 1.87 m (docs/solver.md,
+        "Sweeps that stop where they converged").
     enabled: False skips the check (the report is still written, marked not checked).
     """
 
@@ -85,6 +92,7 @@ class ConsistencyConfig:
     max_violation: float = 1e-6
     window_s: float = 10.0
     seam_jump_max_m: float = 0.1
+    sweep_move_max_m: float = 0.1
     enabled: bool = True
 
     def __post_init__(self) -> None:
@@ -120,6 +128,7 @@ class ConsistencyReport:
     dynamics_ms: float = float("nan")
     max_violation: float = 0.0
     seam_jump_v_m: float = float("nan")  # the windowed smoother's largest vertical step at a seam (m)
+    last_sweep_move_m: float = float("nan")  # the windowed smoother's largest change made by its last sweep (m)
     # per stance run: (foot index into ``feet``, t_start, t_end, mean square per dof, cost)
     feet: list[str] = field(default_factory=list)
     stance_table: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
@@ -167,6 +176,7 @@ def check(est, pre, antenna_sensor: str | None, l_S: np.ndarray, sigma_zv_mps: f
     jumps = est.stats.extra.get("seam_jump_v_m")
     if jumps:
         rep.seam_jump_v_m = float(max(jumps))
+    rep.last_sweep_move_m = float(est.stats.extra.get("last_sweep_move_m", float("nan")))
     t = np.asarray(est.t_s, float)
     g = pre.gnss
     k = np.zeros(0, dtype=np.int64)
@@ -256,5 +266,9 @@ def check(est, pre, antenna_sensor: str | None, l_S: np.ndarray, sigma_zv_mps: f
         if np.isfinite(rep.seam_jump_v_m) and rep.seam_jump_v_m > cfg.seam_jump_max_m:
             reasons.append(f"the windows' heights step by {rep.seam_jump_v_m:.2f} m at a seam (limit "
                            f"{cfg.seam_jump_max_m:g} m; smoother_windows.above_s = 0 for the full solve)")
+        if np.isfinite(rep.last_sweep_move_m) and rep.last_sweep_move_m > cfg.sweep_move_max_m:
+            reasons.append(f"the windows had not settled: the last sweep still moved a window by "
+                           f"{rep.last_sweep_move_m:.2f} m (limit {cfg.sweep_move_max_m:g} m; more "
+                           f"smoother_windows.sweeps, or smoother_windows.above_s = 0 for the full solve)")
         rep.passed = not reasons
     return rep

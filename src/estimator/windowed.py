@@ -690,6 +690,8 @@ def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_
             pre.log.append(f"smoother: {skip['skipped_solves']} window solve(s) of the later sweeps skipped (their seam "
                            f"priors moved by <= smoother_windows.resolve_tol = {skip['resolve_tol']:g} since their last "
                            f"solve); {sweeps} of at most {skip['sweeps_max']} sweep(s)")
+    if skip is not None and sweeps > 1:
+        stats.extra["last_sweep_move_m"] = last_sweep_move(skip["resolves"], sweeps)
     jv, jh = seam_jumps(pieces, sensors)
     stats.extra["seam_jump_v_m"] = [float(v) for v in jv]
     stats.extra["seam_jump_h_m"] = [float(v) for v in jh]
@@ -708,6 +710,16 @@ def _stitch(pieces, K1, pre, cfg, dims, set_name, sensor_segments, chain, stats_
     return make_estimate("smoother", lay, x_all, spec_all, pre, cfg, dims, set_name, sensor_segments, stats,
                          gnss_rejected_k=rej, gnss_rejected_chi2=np.full(len(rej), np.nan),
                          lever_arm_S=est_last.lever_arm_S)
+
+
+def last_sweep_move(resolves, sweeps_run: int) -> float:
+    """The largest sensor position change (m) that the last sweep's solves made to their windows
+    (``resolves``: [sweep, window, prior step, change or None when skipped]); 0 when that sweep
+    skipped every window. A block Gauss-Seidel's last step bounds how far it still is from its
+    fixed point from below only: a sweep that still moves a window by decimetres has not settled
+    (``consistency.sweep_move_max_m``; docs/solver.md, "Sweeps that stop where they converged")."""
+    moves = [m for sw, _w, _step, m in resolves if sw == sweeps_run - 1 and m is not None]
+    return float(max(moves)) if moves else 0.0
 
 
 def seam_jumps(pieces, sensors) -> tuple[np.ndarray, np.ndarray]:
