@@ -132,3 +132,58 @@ def test_an_exact_pass_that_runs_on_is_stopped_at_its_budget(monkeypatch):
     assert new.stats.extra["stance_height_exact_failed"] == "Maximum_Iterations_Exceeded (budget 0)"
     assert new.stats.extra["passes"][1] == 0
     assert new.stats.cost == ref.stats.cost
+
+
+def test_robust_then_exact_choice_is_checked():
+    with pytest.raises(InputError, match="robust_then_exact"):
+        SolverOptions(robust_then_exact="both")
+    assert SolverOptions().robust_then_exact == "separate"
+
+
+def _passes_losses(monkeypatch, s, mode):
+    """(contacts loss, stance-height loss, iterations, converged) of every IPOPT pass of an
+    estimate whose least-squares pass is made to find one zero-velocity outlier (so the robust
+    loss on the zero-velocity updates is switched on together with the exact curvature)."""
+    from gnssmocap.estimator import estimate as E
+    from gnssmocap.estimator import solve as S
+
+    orig_run, orig_out = S.run, E.contact_outliers
+    seen = []
+
+    def run(solver, nlp, *a, **k):
+        out = orig_run(solver, nlp, *a, **k)
+        loss = {st.name: st.loss for st in nlp.stages if st.name in ("contacts", "stance_height")}
+        seen.append((loss.get("contacts"), loss.get("stance_height"), out[3].iterations, out[3].converged))
+        return out
+
+    def outliers(problem, x, p, cfg):
+        found = orig_out(problem, x, p, cfg)
+        return found or [(problem.spec.feet[0], 0, 100.0)]
+
+    monkeypatch.setattr(S, "run", run)
+    monkeypatch.setattr(E, "contact_outliers", outliers)
+    cfg = EstimatorConfig().with_overrides([f"solver_options.robust_then_exact={mode}"])
+    est = api.estimate(s, cfg, codegen=False)
+    monkeypatch.setattr(S, "run", orig_run)
+    monkeypatch.setattr(E, "contact_outliers", orig_out)
+    return est, seen
+
+
+@pytest.mark.slow
+def test_a_robust_loss_switched_on_is_solved_clipped_before_the_exact_pass(monkeypatch):
+    """``robust_then_exact = "separate"``: when the least-squares pass switches the robust loss
+    on the zero-velocity updates on, the next pass has that loss with the clipped curvature, and
+    only the pass after it the exact one (``"together"``: both in one pass, where the running
+    windows of an hour's walk ran past the exact pass' budget); both reach the same minimum."""
+    s = simulate(SimConfig(scenario="walking", seed=5, still_s=3.0, duration_s=16.0))
+    sep, seen_sep = _passes_losses(monkeypatch, s, "separate")
+    tog, seen_tog = _passes_losses(monkeypatch, s, "together")
+    assert sep.converged and tog.converged, (sep.stats.status, tog.stats.status)
+    # (contacts loss, stance-height loss) per pass: the first pass least squares and clipped
+    assert [x[:2] for x in seen_sep[:3]] == [(None, "geman+clipped"), ("huber", "geman+clipped"), ("huber", "geman")]
+    assert [x[:2] for x in seen_tog[:2]] == [(None, "geman+clipped"), ("huber", "geman")]
+    assert all(x[3] for x in seen_sep)
+    # the same minimum
+    assert abs(sep.stats.cost - tog.stats.cost) <= 1e-6 * abs(tog.stats.cost)
+    dp = max(float(np.abs(sep.sensors[k].p_L - tog.sensors[k].p_L).max()) for k in sep.sensors)
+    assert dp < 1e-3
