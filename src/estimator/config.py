@@ -314,12 +314,6 @@ class SolverOptions:
     stance_height_hessian: str = "exact-final"
     #: ``exact-final``: the scaled tolerance of the clipped first pass before the exact passes
     stance_height_switch_tol: float = 1e-3
-    #: ``exact-final`` when the first pass switches a robust loss on (zero-velocity outliers,
-    #: graduated GNSS): ``separate`` (default): a pass with the new loss and the clipped
-    #: curvature (to ``stance_height_switch_tol``), then the exact one; ``together``: the exact
-    #: curvature and the new loss in one pass (the former path: in an hour's running windows that
-    #: pass exceeded its budget and the window was solved again from its guess, docs/solver.md)
-    robust_then_exact: str = "separate"
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -332,7 +326,6 @@ class SolverOptions:
         _choice("solver.hessian", self.hessian, ("exact", "gauss-newton"))
         _choice("solver_options.backend", self.backend, BACKENDS)
         _choice("solver_options.gn_step", self.gn_step, GN_STEPS)
-        _choice("solver_options.robust_then_exact", self.robust_then_exact, ("separate", "together"))
         _choice("solver_options.linear_solver", self.linear_solver, LINEAR_SOLVERS)
         if not (self.neg_curv_test_tol >= 0):
             raise InputError(f"solver_options.neg_curv_test_tol must be >= 0, got {self.neg_curv_test_tol}")

@@ -543,6 +543,10 @@ def _run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, pro
         pre.log.append(f"GNSS: the {gnss_loss_final} loss from the least-squares solution (robust.gnss_graduated)")
         spec = replace(spec, gnss_loss=gnss_loss_final)
         rebuild = True
+    sh_exact_now = sh_exact and passes[-1].converged
+    if sh_exact_now:
+        spec = replace(spec, stance_height_hessian="exact")
+        rebuild = True
     def solve_rebuilt(spec_new, x_start, lam, options=None):
         """A pass on the problem of ``spec_new`` (assembled, or taken from the cache), warm started."""
         nonlocal problem, p, solver, cb
@@ -553,24 +557,6 @@ def _run_smoother(session, pre, cfg, dims, set_name, sensor_segments, chain, pro
         cb.finish()
         solver, cb = new_solver(problem, options)
         return solve(x_start, lam)
-
-    sh_exact_now = sh_exact and passes[-1].converged
-    if sh_exact_now and rebuild and so.robust_then_exact == "separate":
-        # a robust loss switched on here moves the minimum: the new losses' minimum is reached
-        # with the clipped curvature first (loosely, as the first pass), and only then the
-        # exact one, which is meant to converge near a minimum. Both at once (``"together"``)
-        # start the exact curvature where the stance-height pairs and the zero-velocity updates
-        # the robust loss lets go sit beyond the loss' inflection: inertia corrections at every
-        # iteration, its budget exceeded in the running windows of an hour's walk and the
-        # estimate solved again from its initial guess (docs/solver.md, "The running windows")
-        x, lam_g, lam_x, _ = solve_rebuilt(spec, x, (lam_g, lam_x), loose if loose_first else None)
-        sh_exact_now = passes[-1].converged
-        rebuild = sh_exact_now
-        if not sh_exact_now:
-            loose_first = False  # not converged: kept as it ended, like any pass
-    if sh_exact_now:
-        spec = replace(spec, stance_height_hessian="exact")
-        rebuild = True
 
     if (resume is not None and spec.stance_height_hessian == "exact" and not passes[-1].converged
             and not passes[-1].status.startswith("Maximum") and passes[-1].status != "Interrupted"):
