@@ -165,6 +165,14 @@ class Robust:
         neighbours is.
     max_reject_share: a solve that ends with more than this share of the GNSS epochs rejected is
         not converged (status says why).
+    contacts_gate: how the smoother's least-squares solution is judged for the robust
+        zero-velocity pass. ``family`` (default): the gate holds for the whole recording's (or
+        window's) N applied updates at once (Sidak: each at probability ``gate_prob ** (1/N)``,
+        chi-square(3) ~30 for N = 700), so the pass follows a residual that the model cannot
+        explain, not the largest of N ordinary ones; ``instant``: each update at ``gate_prob``
+        (16.3), the former test, which a 120 s window of the hour's running passed with 13 of
+        ~600 updates at chi-square <= 17 and then spent 41-200 iterations on a robust pass
+        (docs/solver.md, "The running windows").
     """
 
     loss: str = "huber"
@@ -174,6 +182,7 @@ class Robust:
     contacts: str = "on"
     detrend_s: float = 10.0
     max_reject_share: float = 0.2
+    contacts_gate: str = "family"
     #: the smoother's GNSS loss graduated like the zero-velocity one: a least-squares pass first,
     #: the loss from its solution (docs/solver.md: the biking sessions' long Newton steps along
     #: the track's weakly held global modes; seeds 0-9: biking 492 -> 213 iterations in all, the
@@ -185,6 +194,7 @@ class Robust:
     def __post_init__(self) -> None:
         _choice("robust.loss", self.loss, LOSSES)
         _choice("robust.contacts", self.contacts, ("on", "always", "filter", "off"))
+        _choice("robust.contacts_gate", self.contacts_gate, ("family", "instant"))
         if not (self.detrend_s > 0):
             raise InputError(f"robust.detrend_s must be > 0 s, got {self.detrend_s}")
         if not (0.0 < self.max_reject_share <= 1.0):

@@ -691,8 +691,22 @@ def contact_outliers(problem, x, p, cfg) -> list[tuple[str, int, float]]:
         return []
     r = problem.nlp.linearize(x, p, {"contacts": inst})[0][2]
     chi = np.sum(r * r, axis=1)
-    bad = chi > gnss_gate(cfg)
+    bad = chi > contacts_gate(cfg, len(inst))
     return [(problem.spec.feet[i // n], int(i % n), float(c)) for i, c in zip(inst[bad], chi[bad])]
+
+
+def contacts_gate(cfg, n_updates: int) -> float:
+    """The chi-square(3) gate on the whitened zero-velocity residuals of ``n_updates`` applied
+    updates (``robust.contacts_gate``): ``family``: the probability ``gate_prob`` holds for all of
+    them at once (Sidak), each at ``gate_prob ** (1 / n_updates)``; ``instant``: each at
+    ``gate_prob`` (``gnss_gate``). inf: gating off."""
+    if cfg.robust.gate_prob <= 0:
+        return float("inf")
+    if cfg.robust.contacts_gate == "instant" or n_updates <= 1:
+        return chi2_quantile_3(cfg.robust.gate_prob)
+    import math
+
+    return chi2_quantile_3(-math.expm1(math.log(cfg.robust.gate_prob) / n_updates), tail=True)
 
 
 def gnss_gate(cfg) -> float:
@@ -702,13 +716,14 @@ def gnss_gate(cfg) -> float:
     return chi2_quantile_3(cfg.robust.gate_prob)
 
 
-def chi2_quantile_3(prob: float) -> float:
+def chi2_quantile_3(prob: float, tail: bool = False) -> float:
     """Quantile of the chi-square distribution with 3 degrees of freedom, by bisection on its
     closed-form survival function ``erfc(sqrt(x/2)) + sqrt(2x/pi) exp(-x/2)`` (relative error
-    < 1e-13 against scipy.stats.chi2.ppf, which costs ~1 s to import)."""
+    < 1e-13 against scipy.stats.chi2.ppf, which costs ~1 s to import). ``tail=True``: ``prob``
+    is the survival probability 1 - p itself (kept exact where p is within 1e-10 of 1)."""
     import math
 
-    tail = 1.0 - float(prob)
+    tail = float(prob) if tail else 1.0 - float(prob)
 
     def sf(x: float) -> float:
         return math.erfc(math.sqrt(x / 2)) + math.sqrt(2 * x / math.pi) * math.exp(-x / 2)

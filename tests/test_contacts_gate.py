@@ -1,0 +1,45 @@
+"""``robust.contacts_gate``: the smoother's robust zero-velocity pass follows a residual the model
+cannot explain at the least-squares solution, judged for all N applied updates at once (``family``,
+Sidak), not the largest of N ordinary residuals (``instant``, each at ``gate_prob``)."""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from gnssmocap import api
+from gnssmocap.errors import InputError
+from gnssmocap.estimator.config import EstimatorConfig, Robust
+from gnssmocap.estimator.estimate import contacts_gate, gnss_gate
+from gnssmocap.sim import SimConfig, simulate
+
+
+def test_family_gate_is_sidak_over_the_updates_and_instant_is_the_former_gate():
+    cfg = EstimatorConfig()
+    assert cfg.robust.contacts_gate == "family"
+    assert contacts_gate(cfg, 1) == gnss_gate(cfg)  # one update: the per-update gate
+    gates = [contacts_gate(cfg, n) for n in (1, 10, 300, 700, 5000)]
+    assert all(b > a for a, b in zip(gates, gates[1:]))
+    for n, g in zip((10, 300, 700, 5000), gates[1:]):
+        ref = scipy.stats.chi2.isf(1.0 - cfg.robust.gate_prob ** (1.0 / n), 3)
+        assert abs(g - ref) <= 1e-9 * ref, (n, g, ref)
+    inst = EstimatorConfig().with_overrides(["robust.contacts_gate=instant"])
+    assert contacts_gate(inst, 700) == gnss_gate(inst)
+    off = EstimatorConfig().with_overrides(["robust.gate_prob=0"])
+    assert contacts_gate(off, 700) == float("inf")
+    with pytest.raises(InputError, match="contacts_gate"):
+        Robust(contacts_gate="bonferroni")
+
+
+@pytest.mark.slow
+def test_false_stances_still_get_the_robust_pass(tmp_path):
+    """The held-out ride whose false stances (a pedalling foot taken for stance: the gait-context
+    test off) collapsed the estimate without the robust zero-velocity pass: their residuals are
+    far beyond the family gate too, so the pass still follows and the ride stays near GNSS."""
+    s = simulate(SimConfig(scenario="biking", seed=7717, duration_s=60.0, still_s=10.0))
+    est = api.estimate(s, EstimatorConfig().with_overrides(["stance.swing_gyr_radps=0"]))
+    assert any("zero-velocity instant(s) beyond the chi-square gate" in line for line in est.log), est.log
+    path = tmp_path / "r.h5"
+    api.save_result(est, path)
+    m = api.evaluate(path, truth=s)
+    assert est.converged
+    assert m["pelvis_rmse_h_m"] < m["raw_gnss_rmse_h_m"]
