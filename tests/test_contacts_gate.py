@@ -43,3 +43,27 @@ def test_false_stances_still_get_the_robust_pass(tmp_path):
     m = api.evaluate(path, truth=s)
     assert est.converged
     assert m["pelvis_rmse_h_m"] < m["raw_gnss_rmse_h_m"]
+
+
+@pytest.mark.slow
+def test_ordinary_residuals_in_running_do_not_start_the_robust_pass():
+    """The default 80 s walk of seed 1 runs from ~66 s; its least-squares solution's largest
+    zero-velocity residual is chi2 ~17 at 73.5 s (a running stance whose foot is truly still),
+    beyond the per-update gate (16.27) but an ordinary extreme of its ~460 updates: the family
+    gate starts no robust pass there, the per-update one did (and so did every running window
+    of the hour's walk, docs/solver.md)."""
+    import re
+
+    s = simulate(SimConfig(scenario="walking", seed=1, duration_s=80.0))
+    new = api.estimate(s, EstimatorConfig(), codegen=False)
+    old = api.estimate(s, EstimatorConfig().with_overrides(["robust.contacts_gate=instant"]), codegen=False)
+    assert new.converged and old.converged, (new.stats.status, old.stats.status)
+    line = [ln for ln in old.log if "zero-velocity instant(s) beyond the chi-square gate" in ln]
+    assert line, old.log
+    worst = float(re.search(r"chi2 (\d+(\.\d+)?)", line[0]).group(1))
+    n = int(np.sum([np.sum(v) for v in new.stance.values()]))
+    assert gnss_gate(EstimatorConfig()) < worst < contacts_gate(EstimatorConfig(), n)
+    assert not any("zero-velocity instant(s) beyond the chi-square gate" in ln for ln in new.log)
+    # the same estimate but for the robust loss on those few updates (4 cm at most measured)
+    dp = max(float(np.abs(new.sensors[k].p_L - old.sensors[k].p_L).max()) for k in new.sensors)
+    assert dp < 0.1, dp

@@ -149,7 +149,8 @@ class Robust:
         bounded force instead of 100 sigmas. ``on`` (default): in the filter's windows (their
         warm start always nearly satisfies the updates) and in the smoother as a second pass,
         started from the least-squares solution, whenever that solution leaves a zero-velocity
-        residual beyond the chi-square gate (``gate_prob``, 3 dof); ``always``: in the smoother
+        residual beyond the chi-square gate (``gate_prob``, 3 dof, for all its updates at once:
+        ``contacts_gate``); ``always``: in the smoother
         from the first iteration (from an initial guess far from the updates the loss can let
         them all go: the x-io foot walk diverged to 627 m); ``filter``: the filter only; ``off``.
     max_reject_s: the filter's gate opens after this long without an accepted fix (s), and
