@@ -159,6 +159,23 @@ def test_one_linearisation_serves_the_filters_three_eliminations(noise_free):
     np.testing.assert_allclose(cov, ref, rtol=1e-3, atol=10 * amplified * np.abs(ref).max())
 
 
+def _random_instant_block(seed: int, n0: int, nr: int, nc: int, extra_rows: int):
+    """A random seam elimination step: the information ``Lam`` (positive definite) and gradient
+    ``g`` of an instant's ``n0`` states followed by ``nr`` remaining ones, and ``nc`` constraint
+    rows ``A0`` on the instant's states."""
+    rng = np.random.default_rng(seed)
+    n = n0 + nr
+    B = rng.standard_normal((n + extra_rows, n))
+    return B.T @ B, rng.standard_normal(n), rng.standard_normal((nc, n0))
+
+
+def _kept_heights(n0: int, rows: list[int]) -> np.ndarray:
+    """The kept functionals' selector E (n0, len(rows)): one unit column per kept state."""
+    E = np.zeros((n0, len(rows)))
+    E[rows, np.arange(len(rows))] = 1.0
+    return E
+
+
 def test_kept_functionals_are_the_constrained_gaussians_marginal():
     """``_keep_functionals`` (a seam's stance height kept out of its instant's elimination):
     the information and gradient of (the remaining variables, k = E^T d_0) equal the inverse
@@ -166,15 +183,11 @@ def test_kept_functionals_are_the_constrained_gaussians_marginal():
     directly (covariance N (N^T Lam N)^-1 N^T over the constraints' null space N)."""
     from gnssmocap.estimator.windowed import _keep_functionals
 
-    rng = np.random.default_rng(3)
     n0, nr, nc = 9, 5, 3
     n = n0 + nr
-    B = rng.standard_normal((n + 4, n))
-    Lam, g = B.T @ B, rng.standard_normal(n)
-    A0 = rng.standard_normal((nc, n0))
+    Lam, g, A0 = _random_instant_block(3, n0, nr, nc, extra_rows=4)
     for m in (0, 1, 2):
-        E = np.zeros((n0, m))
-        E[[2, 7][:m], np.arange(m)] = 1.0
+        E = _kept_heights(n0, [2, 7][:m])
         Lm, gm = _keep_functionals(Lam, g, A0, n0, E)
         N = null_space(np.hstack([A0, np.zeros((nc, nr))]), n)
         Sig = N @ np.linalg.inv(N.T @ Lam @ N) @ N.T
@@ -216,15 +229,10 @@ def test_kept_functionals_by_blocks_equal_the_dense_change_of_variables():
     instant of 7 sensors, 25 joint rows, ~110 remaining columns, 0-3 kept heights)."""
     from gnssmocap.estimator.windowed import _keep_functionals
 
-    rng = np.random.default_rng(7)
     n0, nr, nc = 91, 112, 25
-    n = n0 + nr
-    B = rng.standard_normal((n + 10, n))
-    Lam, g = B.T @ B, rng.standard_normal(n)
-    A0 = rng.standard_normal((nc, n0))
+    Lam, g, A0 = _random_instant_block(7, n0, nr, nc, extra_rows=10)
     for m in (0, 1, 3):
-        E = np.zeros((n0, m))
-        E[[2, 14, 50][:m], np.arange(m)] = 1.0
+        E = _kept_heights(n0, [2, 14, 50][:m])
         Lm, gm = _keep_functionals(Lam, g, A0, n0, E)
         Ld, gd = _keep_functionals_dense(Lam, g, A0, n0, E)
         assert np.abs(Lm - Ld).max() <= 1e-9 * np.abs(Ld).max(), m
