@@ -149,8 +149,8 @@ class Robust:
         bounded force instead of 100 sigmas. ``on`` (default): in the filter's windows (their
         warm start always nearly satisfies the updates) and in the smoother as a second pass,
         started from the least-squares solution, whenever that solution leaves a zero-velocity
-        residual beyond the chi-square gate (``gate_prob``, 3 dof, for all its updates at once:
-        ``contacts_gate``); ``always``: in the smoother
+        residual beyond the chi-square gate (``gate_prob``, 3 dof, per update or for all its
+        updates at once: ``contacts_gate``); ``always``: in the smoother
         from the first iteration (from an initial guess far from the updates the loss can let
         them all go: the x-io foot walk diverged to 627 m); ``filter``: the filter only; ``off``.
     max_reject_s: the filter's gate opens after this long without an accepted fix (s), and
@@ -167,13 +167,15 @@ class Robust:
     max_reject_share: a solve that ends with more than this share of the GNSS epochs rejected is
         not converged (status says why).
     contacts_gate: how the smoother's least-squares solution is judged for the robust
-        zero-velocity pass. ``family`` (default): the gate holds for the whole recording's (or
-        window's) N applied updates at once (Sidak: each at probability ``gate_prob ** (1/N)``,
-        chi-square(3) ~30 for N = 700), so the pass follows a residual that the model cannot
-        explain, not the largest of N ordinary ones; ``instant``: each update at ``gate_prob``
-        (16.3), the former test, which a 120 s window of the hour's running passed with 13 of
-        ~600 updates at chi-square <= 17 and then spent 41-200 iterations on a robust pass
-        (docs/solver.md, "The running windows").
+        zero-velocity pass. ``instant`` (default): each update at ``gate_prob`` (16.3), which a
+        120 s window of the hour's running passed with 13 of ~600 updates at chi-square <= 17 and
+        then spent 41-200 iterations on a robust pass (docs/solver.md, "The running windows");
+        ``family``: the gate holds for the whole recording's (or window's) N applied updates at
+        once (Sidak: each at probability ``gate_prob ** (1/N)``, chi-square(3) ~30 for N = 700),
+        so the pass follows a residual that the model cannot explain, not the largest of N
+        ordinary ones. Not the default: on the hour's walk its running windows still took
+        160-184 iterations, on a cut of them the running vertical was worse (2.5 -> 5.2 m
+        RMSE), and the real recordings are not measured with it (docs/solver.md).
     """
 
     loss: str = "huber"
@@ -183,7 +185,7 @@ class Robust:
     contacts: str = "on"
     detrend_s: float = 10.0
     max_reject_share: float = 0.2
-    contacts_gate: str = "family"
+    contacts_gate: str = "instant"
     #: the smoother's GNSS loss graduated like the zero-velocity one: a least-squares pass first,
     #: the loss from its solution (docs/solver.md: the biking sessions' long Newton steps along
     #: the track's weakly held global modes; seeds 0-9: biking 492 -> 213 iterations in all, the
