@@ -242,6 +242,14 @@ def rolling_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfi
     the contact-point zero velocity (``terms.contact_point = "rolling"``): at the sensor point
     a rolling foot's zero-velocity update removes real progression.
     """
+    w_rms, a_rms = window_rms(acc_S, gyr_S, W, gravity_mps2)
+    return (w_rms < cfg.rolling_gyr_radps) & (a_rms < cfg.rolling_acc_mps2)
+
+
+def window_rms(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, gravity_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,), (N,): the window-RMS angular rate (rad/s) and the window-RMS deviation of the
+    specific force from ``gravity_mps2`` along its window mean direction (m/s^2; SHOE's
+    accelerometer term), over ``W``-sample windows (``_moving_sum``)."""
     acc = np.asarray(acc_S, float)
     gyr = np.asarray(gyr_S, float)
     g = float(gravity_mps2)
@@ -249,7 +257,7 @@ def rolling_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfi
     S_a = _moving_sum(acc, W)
     S_a2 = _moving_sum(np.sum(acc * acc, axis=1), W)
     a_rms = np.sqrt(np.maximum(S_a2 - 2.0 * g * np.linalg.norm(S_a, axis=1) + W * g * g, 0.0) / W)
-    return (w_rms < cfg.rolling_gyr_radps) & (a_rms < cfg.rolling_acc_mps2)
+    return w_rms, a_rms
 
 
 #: quiet-sample limits of ``rest_gravity_mps2``: window-RMS angular rate (rad/s), specific-force
@@ -488,14 +496,7 @@ def every_stance_instants(t_s: np.ndarray, acc_S: np.ndarray, gyr_S: np.ndarray,
     starts, ends = swing_runs(t, gyr_S, cfg)
     if len(starts) < 2:
         return added
-    W = cfg.window_samples(rate_hz)
-    gyr = np.asarray(gyr_S, float)
-    acc = np.asarray(acc_S, float)
-    g = float(gravity_mps2)
-    w_rms = np.sqrt(_moving_sum(np.sum(gyr * gyr, axis=1), W) / W)
-    S_a = _moving_sum(acc, W)
-    a_rms = np.sqrt(np.maximum(_moving_sum(np.sum(acc * acc, axis=1), W) - 2.0 * g * np.linalg.norm(S_a, axis=1)
-                               + W * g * g, 0.0) / W)
+    w_rms, a_rms = window_rms(acc_S, gyr_S, cfg.window_samples(rate_hz), gravity_mps2)
     near = np.clip(np.searchsorted(t, tk), 0, len(t) - 1)
     prev = np.clip(near - 1, 0, len(t) - 1)
     near = np.where(np.abs(t[prev] - tk) < np.abs(t[near] - tk), prev, near)
