@@ -107,6 +107,12 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     "every stance (per-stride rule) on": ["stance.every_stance=true"],
     "every stance on, stride lever 0.1 m": ["stance.every_stance=true", "sigmas.zero_velocity_stride_turn_m=0.1"],
     "every stance on, stride lever 0.4 m": ["stance.every_stance=true", "sigmas.zero_velocity_stride_turn_m=0.4"],
+    # the per-stride rule's heel-strike guard on the detector's own flags (docs/real-recordings.md)
+    "impact guard on": ["stance.impact_guard=true"],
+    "impact guard and every stance on": ["stance.impact_guard=true", "stance.every_stance=true"],
+    # a foot turning on the ground about the vertical (stance.pivot_gyr_radps, docs/real-recordings.md)
+    "pivot test on": ["stance.pivot_gyr_radps=1.0"],
+    "pivot test and every stance on": ["stance.pivot_gyr_radps=1.0", "stance.every_stance=true"],
 }
 
 

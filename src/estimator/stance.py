@@ -167,10 +167,20 @@ class StanceConfig:
     #: ground behind it (10-1's chosen instants: < 6 m/s^2 within 0.15 s after them)
     every_stance_impact_mps2: float = 6.0
     every_stance_impact_s: float = 0.15
+    #: the same heel-strike guard for the detector's own flags (``impact_ahead``): a stationary
+    #: sample followed within ``every_stance_impact_s`` by a window-RMS specific-force deviation
+    #: above ``every_stance_impact_mps2`` is terminal swing (a foot that lands was in the air), and
+    #: is dropped before the runs are cleaned. Off by default (``docs/real-recordings.md``)
+    impact_guard: bool = False
+    #: pivot test (``pivot_still``): SHOE's statistic with the angular rate's part about the
+    #: window's mean specific force (up) left out, and that part's window RMS below this (rad/s):
+    #: a foot turning on the ground about the vertical (a U-turn). 0 switches it off (default)
+    pivot_gyr_radps: float = 0.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.every_stance, bool):
-            raise InputError(f"must be true or false, got {self.every_stance!r}", field="stance.every_stance")
+        for name in ("every_stance", "impact_guard"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"must be true or false, got {getattr(self, name)!r}", field=f"stance.{name}")
         for name in ("consistency_acc_mps2",):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and not np.isnan(v)):
@@ -182,7 +192,7 @@ class StanceConfig:
         for name in ("min_stance_s", "erode_s", "consistency_window_s", "consistency_min_run_s", "swing_gyr_radps",
                      "swing_window_s", "rolling_gyr_radps", "rolling_acc_mps2", "sample_min_stance_s",
                      "every_stance_swing_merge_s", "every_stance_swing_min_s", "every_stance_max_s",
-                     "every_stance_max_gyr_radps", "every_stance_impact_mps2", "every_stance_impact_s"):
+                     "every_stance_max_gyr_radps", "every_stance_impact_mps2", "every_stance_impact_s", "pivot_gyr_radps"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"must be a non-negative number, got {v!r}", field=f"stance.{name}")
@@ -244,6 +254,31 @@ def rolling_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfi
     """
     w_rms, a_rms = window_rms(acc_S, gyr_S, W, gravity_mps2)
     return (w_rms < cfg.rolling_gyr_radps) & (a_rms < cfg.rolling_acc_mps2)
+
+
+def pivot_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig, gravity_mps2: float) -> np.ndarray:
+    """(N,) bool: a foot turning on the ground about the vertical — SHOE's test (``shoe_statistic``)
+    on the specific force and on the angular rate's *tilt* part (perpendicular to the window's
+    mean specific force, i.e. to up), passing, and the window-RMS rate *about* up below
+    ``cfg.pivot_gyr_radps``.
+
+    In a U-turn a standing foot spins on its sole (Voisard et al. trial 2-1, foot_r's stance
+    16.09-16.73 s: its quietest 0.05 s turns at 0.6-0.8 rad/s about up, <= 0.1 rad/s of tilt,
+    0.44-0.54 m/s^2 of deviation), which SHOE's joint budget (0.7 rad/s alone) refuses; a swinging
+    foot pitches (its tilt part exceeds SHOE's limit). The sensor of a pivoting foot moves at
+    omega x r about the pivot; the turning zero-velocity sigma (``sigmas.zero_velocity_turn_m``)
+    grows with the rate and so weakens the update accordingly.
+    """
+    acc = np.asarray(acc_S, float)
+    gyr = np.asarray(gyr_S, float)
+    S_a = _moving_sum(acc, W)
+    u = S_a / np.maximum(np.linalg.norm(S_a, axis=1), 1e-12)[:, None]
+    outer = _moving_sum((gyr[:, :, None] * gyr[:, None, :]).reshape(len(gyr), 9), W).reshape(-1, 3, 3)
+    up2 = np.maximum(np.einsum("ni,nij,nj->n", u, outer, u), 0.0)  # sum over the window of (w_k . u_n)^2
+    tilt2 = np.maximum(np.trace(outer, axis1=1, axis2=2) - up2, 0.0)
+    _, a_rms = window_rms(acc, gyr, W, gravity_mps2)
+    T = (W * a_rms**2 / cfg.sigma_acc_mps2**2 + tilt2 / cfg.sigma_gyr_radps**2) / W
+    return (T < cfg.gamma) & (np.sqrt(up2 / W) < cfg.pivot_gyr_radps)
 
 
 def window_rms(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, gravity_mps2: float) -> tuple[np.ndarray, np.ndarray]:
@@ -442,6 +477,8 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, mi
     still = T < cfg.gamma
     if cfg.rolling_gyr_radps > 0:
         still |= rolling_still(stream.acc_S, stream.gyr_S, W, cfg, g)
+    if cfg.pivot_gyr_radps > 0:
+        still |= pivot_still(stream.acc_S, stream.gyr_S, W, cfg, g)
     if cfg.min_stance_s > 0:
         still = clean_runs(t, still, cfg.min_stance_s)
     if cfg.consistency_window_s > 0 and np.isfinite(cfg.consistency_acc_mps2) and still.any():
@@ -452,9 +489,23 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, mi
             still = restore_peeled_next_to_swing(t, stream.gyr_S, shoe, still, cfg)
     if still.any():
         still = gait_context(t, stream.gyr_S, still, cfg)
-    if cfg.min_stance_s > 0 or cfg.erode_s > 0:
+    if cfg.impact_guard and still.any():
+        still &= ~impact_ahead(t, window_rms(stream.acc_S, stream.gyr_S, W, g)[1], cfg.every_stance_impact_mps2,
+                               cfg.every_stance_impact_s)
+    if cfg.min_stance_s > 0 or cfg.erode_s > 0 or cfg.impact_guard:
         still = clean_runs(t, still, cfg.min_stance_s, cfg.erode_s)
     return still
+
+
+def impact_ahead(t_s: np.ndarray, a_rms: np.ndarray, limit_mps2: float, horizon_s: float) -> np.ndarray:
+    """(N,) bool: a sample followed within ``horizon_s`` (the samples after it up to t + horizon_s)
+    by one whose window-RMS specific-force deviation ``a_rms`` exceeds ``limit_mps2``: a heel
+    strike's jolt lies ahead, so the foot is still in the air (``StanceConfig.impact_guard``; the
+    per-stride rule's guard on its instants, ``every_stance_instants``)."""
+    t = np.asarray(t_s, float)
+    c = np.r_[0, np.cumsum(np.asarray(a_rms, float) > limit_mps2)]
+    hi = np.searchsorted(t, t + horizon_s + 1e-12, side="right")
+    return c[hi] - c[np.arange(1, len(t) + 1)] > 0
 
 
 def swing_runs(t_s: np.ndarray, gyr_S: np.ndarray, cfg: StanceConfig) -> tuple[np.ndarray, np.ndarray]:
