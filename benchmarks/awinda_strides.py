@@ -11,7 +11,8 @@ same foot streams. Per foot, each annotated stance's position is read at its mid
 between heel strike and the next toe-off; ours interpolated between the 10 Hz instants), and
 each stride is the horizontal displacement between consecutive stances; the strides are cut at
 the U-turn (only stances wholly before its start or after its end count). Prints per stride
-ours, gaitmap and the difference, and per leg the sums, how many of the leg's stances had a
+ours, gaitmap and the difference, per leg the sums, the cadence check (``cadence_check``: inner
+strides' mean length back over out against their mean time out over back), how many of the leg's stances had a
 zero-velocity update (ours at the instants), and our foot's accelerometer bias. Appends one JSON
 line to ``benchmarks/out/awinda_strides.jsonl``.
 """
@@ -50,6 +51,21 @@ def strides(t_s: np.ndarray, p: np.ndarray, mids: np.ndarray, uturn_s: tuple[flo
     for leg, sel in (("out", mids < uturn_s[0]), ("back", mids > uturn_s[1])):
         q = at[sel]
         out[leg] = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    return out
+
+
+def cadence_check(ours: dict, mids: np.ndarray, uturn_s: tuple[float, float]) -> dict:
+    """Stride length against stride time, out against back: the inner strides of each leg (its
+    first and last left out: starting, and the U-turn) give mean length L and mean time T (s,
+    between the annotated stance middles). A walker's stride length grows with cadence (the walk
+    ratio, step length over step rate, is constant for a person across speeds: Sekiya and
+    Nagasaki 1998), so the estimate's L_back / L_out should be close to T_out / T_back."""
+    out = {}
+    for leg, sel in (("out", mids < uturn_s[0]), ("back", mids > uturn_s[1])):
+        L, T = np.asarray(ours[leg]), np.diff(mids[sel])
+        out[leg] = {"L_m": float(np.mean(L[1:-1])), "T_s": float(np.mean(T[1:-1]))}
+    out["L_back_over_out"] = out["back"]["L_m"] / out["out"]["L_m"]
+    out["T_out_over_back"] = out["out"]["T_s"] / out["back"]["T_s"]
     return out
 
 
@@ -95,6 +111,7 @@ def main() -> int:
             gz = peer[foot]["off"]["zupt"]
             tt = session.imus[foot].t_s
             r["gaitmap_updated"] = [bool(np.any(gz & (tt >= b - 1e-9) & (tt <= a + 1e-9))) for b, a in stances]
+        r["cadence"] = cadence_check(ours, mids, trial.uturn_s)
         rec[foot] = r
         print(f"{args.trial} {foot}: accelerometer bias {np.round(est.sensors[foot].ba, 3)} m/s^2")
         for leg in ("out", "back"):
@@ -109,6 +126,9 @@ def main() -> int:
             else:
                 print(f"  {leg}: ours {o.sum():.2f} m over {len(o)} strides; updates {u}")
             print("    ours (m): " + " ".join(f"{x:.3f}" for x in o))
+        c = r["cadence"]
+        print(f"  inner strides: L out {c['out']['L_m']:.3f} back {c['back']['L_m']:.3f} m, T out {c['out']['T_s']:.3f} back "
+              f"{c['back']['T_s']:.3f} s: L_back/L_out {c['L_back_over_out']:.3f} against T_out/T_back {c['T_out_over_back']:.3f}")
     L = rec["legs"]
     print("legs: " + " ".join(f"{s} {L[s]['out_m']:.2f}/{L[s]['back_m']:.2f}" for s in ("pelvis", "foot_l", "foot_r"))
           + f" | converged {est.converged} | {wall:.0f} s")
