@@ -41,6 +41,7 @@ VARIANTS = {
     "impact guard and every stance on": ["stance.impact_guard=true", "stance.every_stance=true"],
     "pivot test on": ["stance.pivot_gyr_radps=1.0"],
     "pivot test and every stance on": ["stance.pivot_gyr_radps=1.0", "stance.every_stance=true"],
+    "pivot test and every stance off": ["stance.pivot_gyr_radps=0", "stance.every_stance=false"],
     "forefoot pivot at the toe tip": ['terms.forefoot_pivot="toe"'],
     "foot's bias about up without its still run's first 2 s": ["foot_bias_up_settle_s=2.0"],
     "foot's bias about up: its still run's first 2 s always left out (no settle test)": ['foot_bias_up_settle_rule="always"'],

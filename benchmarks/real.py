@@ -110,9 +110,13 @@ FOOT_VARIANTS: dict[str, list[str]] = {
     # the per-stride rule's heel-strike guard on the detector's own flags (docs/real-recordings.md)
     "impact guard on": ["stance.impact_guard=true"],
     "impact guard and every stance on": ["stance.impact_guard=true", "stance.every_stance=true"],
-    # a foot turning on the ground about the vertical (stance.pivot_gyr_radps, docs/real-recordings.md)
+    # a foot turning on the ground about the vertical (stance.pivot_gyr_radps, docs/real-recordings.md);
+    # the pivot test and the per-stride rule are the default since issue 16's Awinda targets
     "pivot test on": ["stance.pivot_gyr_radps=1.0"],
     "pivot test and every stance on": ["stance.pivot_gyr_radps=1.0", "stance.every_stance=true"],
+    "pivot test off": ["stance.pivot_gyr_radps=0"],
+    "every stance off": ["stance.every_stance=false"],
+    "pivot test and every stance off": ["stance.pivot_gyr_radps=0", "stance.every_stance=false"],
 }
 
 

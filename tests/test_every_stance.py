@@ -46,7 +46,7 @@ def _pre(session, **stance):
 
 def test_one_update_per_stance_none_in_a_swing(fast_rolling_walk):
     s = fast_rolling_walk
-    off = _pre(s, **STRICT)
+    off = _pre(s, **STRICT, every_stance=False)
     on = _pre(s, **STRICT, every_stance=True)
     assert off.stance_stride == {}
     tc = np.asarray(s.truth.t_s)
@@ -71,7 +71,7 @@ def test_default_detector_keeps_quiet_stances(fast_rolling_walk):
     """With the default detector the rule only fills stances it left empty: a stance the
     detector covers gets no second update."""
     on = _pre(fast_rolling_walk, every_stance=True)
-    off = _pre(fast_rolling_walk)
+    off = _pre(fast_rolling_walk, every_stance=False)
     for foot in ("foot_l", "foot_r"):
         added = on.stance_stride.get(foot, np.zeros(len(on.t_s), bool))
         assert np.array_equal(on.stance[foot] & ~added, off.stance[foot])
@@ -114,7 +114,9 @@ def test_config_is_checked():
 @pytest.mark.parametrize("name", ["1-1", "2-1", "10-1"])
 def test_awinda_every_stance_covered_none_added_in_a_swing(name):
     """Voisard et al. trials at the 10 Hz instants: the fast walker (10-1) gets an update in
-    every stance (6/16 and 4/15 without the rule), and no trial gets an added flag in a swing."""
+    every stance (8/16 and 4/15 without the rule, with the default pivot test; 6/16 and 4/15
+    without either), and no trial gets an added flag in a swing; every stance of every trial has
+    an update with the defaults (the issue's >= 94 % target)."""
     from gnssmocap.io.datasets.voisard import read_voisard_trial
 
     trial = read_voisard_trial(IPOL, name)
@@ -125,7 +127,11 @@ def test_awinda_every_stance_covered_none_added_in_a_swing(name):
         before = stance_agreement(pre.t_s, pre.stance[foot] & ~added, trial.swings_s[foot], trial.trial_s)
         assert ag.flagged_in_swing == before.flagged_in_swing, foot
         if name == "10-1":
-            assert before.share_stances_with_zupt < 0.5
-            assert ag.share_stances_with_zupt >= 0.94, (foot, ag)
+            assert before.share_stances_with_zupt <= 0.5
         else:
             assert ag.stances_with_zupt >= before.stances_with_zupt
+        assert ag.share_stances_with_zupt >= 0.94, (foot, ag)
+    # the defaults are the rule and the pivot test: the estimator gets the same flags
+    dflt = preprocess(trial.session, PreprocessConfig())
+    for foot in ("foot_l", "foot_r"):
+        assert np.array_equal(dflt.stance[foot], pre.stance[foot]), foot

@@ -55,10 +55,11 @@ def test_pivot_about_up_is_still_a_tilting_foot_is_not():
     # a pivot faster than the limit: refused
     acc, gyr = _spinning(up0, 1.3)
     assert not pivot_still(acc, gyr, W, cfg, G).any()
-    # switched off (default), the detector is SHOE's
+    # switched off, the detector is SHOE's
     acc, gyr = _spinning(up0, 0.8, n=300)
     s = ImuStream(name="foot_r", segment="foot_r", t_s=np.arange(300) / RATE, acc_S=acc, gyr_S=gyr)
-    assert not detect_stance_samples(s, StanceConfig(gravity_from_rest=False, consistency_window_s=0, swing_gyr_radps=0)).any()
+    assert not detect_stance_samples(s, StanceConfig(gravity_from_rest=False, consistency_window_s=0, swing_gyr_radps=0,
+                                                     pivot_gyr_radps=0.0)).any()
     on = detect_stance_samples(s, StanceConfig(gravity_from_rest=False, consistency_window_s=0, swing_gyr_radps=0,
                                                pivot_gyr_radps=1.0))
     assert on[W:-W].all()
@@ -94,7 +95,8 @@ def test_awinda_pivot_covers_the_uturn_stance_and_no_swing(trials):
     """2-1 foot_r's U-turn stance (16.09-16.73 s: the foot spins about up at 0.6-0.8 rad/s) gets
     an update at the 10 Hz instants with the pivot test and none without it; no trial gets a
     new flag inside an annotated swing, at the samples or at the instants."""
-    off_cfg, on_cfg = StanceConfig(), StanceConfig(pivot_gyr_radps=1.0)
+    off_cfg, on_cfg = StanceConfig(pivot_gyr_radps=0.0, every_stance=False), StanceConfig(every_stance=False)
+    assert on_cfg.pivot_gyr_radps == 1.0  # the default
     for name, tr in trials.items():
         off = preprocess(tr.session, PreprocessConfig(stance=off_cfg))
         on = preprocess(tr.session, PreprocessConfig(stance=on_cfg))

@@ -41,10 +41,13 @@ walks; 8.2 rad/s simulated), while a pedalling foot turns at 1-2.5 rad/s at most
 short run is therefore kept only if the foot's angular rate exceeds ``swing_gyr_radps`` within
 ``swing_window_s`` of it; short quiet moments without a swing (fidgeting while standing) lose
 their update, which costs little.
-Per-stride rule (beyond Skog et al.; ``every_stance``, off by default): gait alternates stance and
+Per-stride rule (beyond Skog et al.; ``every_stance``, on by default): gait alternates stance and
 swing, so a stance lies between two swings of a foot; where the detector flags no processing
 instant in it, its quietest instant (``every_stance_instants``) becomes a zero-velocity update
 too, with a weaker sigma (``sigmas.stride_zero_velocity_sigma``).
+Pivot test (beyond Skog et al.; ``pivot_gyr_radps``, 1 rad/s by default): a foot turning on its
+sole about the vertical (a U-turn) passes SHOE's test with the rate's tilt part alone while its
+rate about up stays below the limit (``pivot_still``).
 ``StanceConfig`` documents the defaults; ``docs/preprocessing.md`` the measurements behind them.
 """
 
@@ -147,8 +150,10 @@ class StanceConfig:
     #: the per-stride rule (``every_stance_instants``): between two swings of a foot there is
     #: one stance; where the detector flags no instant in it, the instant of it whose
     #: window-RMS angular rate (``window_s``) is smallest becomes a zero-velocity update too,
-    #: with the weaker sigma of ``sigmas.stride_zero_velocity_sigma``. Off by default.
-    every_stance: bool = False
+    #: with the weaker sigma of ``sigmas.stride_zero_velocity_sigma``. On by default (Voisard et al.
+    #: 10-1: 6/16 and 4/15 stances updated without it, 16/16 and 15/15 with it; nothing added on
+    #: 1-1, 2-1 or the x-io walks; simulated walks within 0.1 %; docs/real-recordings.md)
+    every_stance: bool = True
     #: a swing of the rule: a run of angular rate above ``swing_gyr_radps`` (its dips below the
     #: limit shorter than ``every_stance_swing_merge_s`` merged: a swinging foot's rate passes
     #: through a minimum where its rotation reverses) lasting at least ``every_stance_swing_min_s``
@@ -174,8 +179,10 @@ class StanceConfig:
     impact_guard: bool = False
     #: pivot test (``pivot_still``): SHOE's statistic with the angular rate's part about the
     #: window's mean specific force (up) left out, and that part's window RMS below this (rad/s):
-    #: a foot turning on the ground about the vertical (a U-turn). 0 switches it off (default)
-    pivot_gyr_radps: float = 0.0
+    #: a foot turning on the ground about the vertical (a U-turn). Default 1.0 rad/s (Voisard et al.
+    #: 2-1 foot_r's U-turn stance turns at 0.6-0.8 rad/s about up; 1.5 and 2 rad/s flag the same
+    #: stances; no flag in a swing on any trial; the simulated feet do not pivot). 0 switches it off
+    pivot_gyr_radps: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("every_stance", "impact_guard"):
