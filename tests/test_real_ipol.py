@@ -3,9 +3,10 @@ the pelvis + feet smoother's walked distances (10 m out, U-turn, 10 m back; no G
 
 Figures (``benchmarks/real.py``, one ``StanceConfig()`` default for all trials), samples:
 stances with a zero-velocity flag / flags inside a swing: 1-1 100 % / 0 % both feet (gaitmap
-2.6 default: 100 % / 1 %); 2-1 100 % and 93.8 % / 0.2 % and 2.0 %; 10-1 37.5 % and 26.7 % /
-0 % (subject 10's feet never rest: the quietest 0.05 s of most stances still turn at
-0.5-0.85 rad/s). Walked legs of 1-1 from the estimate: pelvis 9.91 / 10.31 m, feet
+2.6 default: 100 % / 1 %); 2-1 100 % and 100 % / 0.2 % and 1.9 % (93.8 % for foot_r without the
+pivot test); 10-1 50 % and 26.7 % / 0 % (subject 10's feet never rest: the quietest 0.05 s of
+most stances still turn at 0.5-0.85 rad/s; at the 10 Hz instants the per-stride rule gives
+every stance an update, ``tests/test_every_stance.py``). Walked legs of 1-1 from the estimate: pelvis 9.91 / 10.31 m, feet
 9.61-10.14 m. The bounds below leave a margin of one stance or ~1 % of the flags.
 """
 

@@ -136,3 +136,16 @@ def test_awinda_impact_guard_drops_the_uturn_terminal_swing_flag(trials):
     off = preprocess(tr.session, PreprocessConfig(stance=StanceConfig()))
     k = int(np.argmin(np.abs(on.t_s - 16.0)))
     assert off.stance["foot_r"][k] and not on.stance["foot_r"][k]
+
+
+def test_the_still_interval_detector_has_no_pivot_test():
+    """The still interval (initial orientation, gyro biases) must be still: a sensor spinning at
+    0.5 rad/s about up is not, though the stance detector's pivot test accepts it."""
+    from gnssmocap.estimator.alignment import STILL_CONFIG, still_mask
+
+    assert STILL_CONFIG.pivot_gyr_radps == 0.0
+    up0 = np.array([np.sin(0.35), 0.0, np.cos(0.35)])
+    acc, gyr = _spinning(up0, 0.5, n=400)
+    s = ImuStream(name="pelvis", segment="pelvis", t_s=np.arange(400) / RATE, acc_S=acc, gyr_S=gyr)
+    assert not still_mask({"pelvis": s})[1].any()
+    assert detect_stance_samples(s, StanceConfig(gravity_from_rest=False, consistency_window_s=0, swing_gyr_radps=0))[5:-5].all()

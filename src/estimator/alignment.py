@@ -50,8 +50,9 @@ STILL_MARGIN_S = 0.25
 #: accelerometer limit (1 m/s^2: real accelerometers read |f| = g +- 0.5 m/s^2 at rest, e.g.
 #: 10.27 m/s^2 on one Xsens MTw of the Voisard et al. data) but a gyroscope limit of 0.2 rad/s
 #: (stance: 0.5): quiet standing sways at ~0.05 rad/s (measured on the same data), while a
-#: sensor still turning at 0.3 rad/s must not be averaged into the initial orientation.
-STILL_CONFIG = StanceConfig(sigma_gyr_radps=0.004, min_stance_s=0.0)
+#: sensor still turning at 0.3 rad/s must not be averaged into the initial orientation. Nor one
+#: spinning about up: the stance detector's pivot test (``stance.pivot_gyr_radps``) is off here.
+STILL_CONFIG = StanceConfig(sigma_gyr_radps=0.004, min_stance_s=0.0, pivot_gyr_radps=0.0)
 
 
 def _samples_in(stream: ImuStream, t0: float, t1: float, t_offset_s: float) -> np.ndarray:

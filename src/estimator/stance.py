@@ -152,7 +152,7 @@ class StanceConfig:
     #: window-RMS angular rate (``window_s``) is smallest becomes a zero-velocity update too,
     #: with the weaker sigma of ``sigmas.stride_zero_velocity_sigma``. On by default (Voisard et al.
     #: 10-1: 6/16 and 4/15 stances updated without it, 16/16 and 15/15 with it; nothing added on
-    #: 1-1, 2-1 or the x-io walks; simulated walks within 0.1 %; docs/real-recordings.md)
+    #: 1-1, 2-1 or the x-io walks; simulated walks within 0.2 %; docs/real-recordings.md)
     every_stance: bool = True
     #: a swing of the rule: a run of angular rate above ``swing_gyr_radps`` (its dips below the
     #: limit shorter than ``every_stance_swing_merge_s`` merged: a swinging foot's rate passes
@@ -507,8 +507,8 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, mi
 def impact_ahead(t_s: np.ndarray, a_rms: np.ndarray, limit_mps2: float, horizon_s: float) -> np.ndarray:
     """(N,) bool: a sample followed within ``horizon_s`` (the samples after it up to t + horizon_s)
     by one whose window-RMS specific-force deviation ``a_rms`` exceeds ``limit_mps2``: a heel
-    strike's jolt lies ahead, so the foot is still in the air (``StanceConfig.impact_guard``; the
-    per-stride rule's guard on its instants, ``every_stance_instants``)."""
+    strike's jolt lies ahead, so the foot is still in the air (``StanceConfig.impact_guard``: the
+    test the per-stride rule's guard makes at its instants, ``every_stance_instants``)."""
     t = np.asarray(t_s, float)
     c = np.r_[0, np.cumsum(np.asarray(a_rms, float) > limit_mps2)]
     hi = np.searchsorted(t, t + horizon_s + 1e-12, side="right")
