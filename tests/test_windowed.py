@@ -12,7 +12,7 @@ from gnssmocap import api
 from gnssmocap.errors import InputError
 from gnssmocap.estimator import estimate as E
 from gnssmocap.estimator.elimination import StepLinearization, null_space
-from gnssmocap.estimator.config import Calibrate, EstimatorConfig, SmootherWindows, SolverOptions
+from gnssmocap.estimator.config import EstimatorConfig, SmootherWindows, SolverOptions
 from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.layout import Layout
 from gnssmocap.estimator.windowed import (last_sweep_move, marginalize_span, prior_step, slice_preprocessed, use_windows,
@@ -252,12 +252,6 @@ def test_a_window_that_does_not_converge_makes_the_estimate_not_converged(noise_
     api.save_result(est, tmp_path / "r.h5")  # still written, marked not converged
     back = api.load_result(tmp_path / "r.h5")
     assert not back.converged
-
-
-def test_calibration_is_refused_with_windows(noise_free):
-    cfg = EstimatorConfig(smoother_windows=SMALL, calibrate=Calibrate(lengths="on"))
-    with pytest.raises(InputError, match="smoother_windows.above_s"):
-        api.estimate(noise_free, cfg)
 
 
 @pytest.mark.slow

@@ -111,7 +111,9 @@ class Calibrate:
         ``off`` (default): the mounts are constants (eq. 2.5 with e = 0).
     The filter does not estimate them in its windows: it uses the prior's values, or with
     ``filter_calibrate_s > 0`` those of a calibrating smoother over the first seconds (with
-    both switches off, that smoother calibrates both; docs/filter.md).
+    both switches off, that smoother calibrates both; docs/filter.md). The windowed smoother
+    (``smoother_windows``) calibrates over its first window's instants and uses those values
+    as constants in every window (``estimator.windowed_calibration``; docs/calibration.md).
     """
 
     lengths: str = "off"

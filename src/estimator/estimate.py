@@ -219,6 +219,10 @@ def _estimate(session: Session, cfg: EstimatorConfig, progress: bool, codegen=No
         from gnssmocap.estimator.windowed import run_windowed, use_windows
 
         run = run_windowed if use_windows(cfg, len(pre.t_s), pre.T_s) else run_smoother
+        if run is run_windowed and cfg.calibrate.any:  # the first window calibrates the body
+            from gnssmocap.estimator.windowed_calibration import run_calibrated_windows
+
+            run = run_calibrated_windows
         est = run(session, pre, cfg, dims, set_name, sensor_segments, chain, progress=progress, t_start=t_start, codegen=codegen)
     check_consistency(est, pre, cfg)
     if session.source_path:
