@@ -1,7 +1,8 @@
 """Why the running windows misfit: the joints' geometry the estimator assumes, term by term at the truth.
 
     python benchmarks/running_geometry.py [--out benchmarks/out] [--seed 1] [--duration 240]
-                                          [--variants constraint,penalty,ideal] [--truth-only]
+                                          [--variants constraint,penalty,calibrated,ideal] [--truth-only]
+                                          [--set KEY=VALUE ...]
 
 A walking session (``gnssmocap simulate --scenario walking``: walking, then the simulator's steady
 running over its last ~15 %; 240 s gives ~37 s of running) is written to a temporary file and:
@@ -14,11 +15,15 @@ running over its last ~15 %; 240 s gives ~37 s of running) is written to a tempo
    the detector's flags against the true contacts (missed running stances, false flags);
 2. unless ``--truth-only``, the session is estimated with each variant, one after the other in
    the same process: ``constraint`` (``terms.joints=constraint``, the hard c_bio), ``penalty``
-   (``terms.joints=penalty``, sigma ``sigmas.joint_m``) and ``ideal`` (the same seed simulated
+   (``terms.joints=penalty``, sigma ``sigmas.joint_m``), ``calibrated`` (``calibrate.lengths`` and
+   ``calibrate.mounts`` on; in windows over the first window) and ``ideal`` (the same seed simulated
    with the estimator's own subject, ``ideal_subject``: the geometry exact; hard c_bio):
    iterations (passes), process CPU seconds, pelvis RMSE horizontal / vertical overall and over
    the walking and running parts, knee flexion and heading RMSE, the dynamics' cost and the
-   accelerometer-bias estimates against the truth.
+   accelerometer-bias estimates against the truth; for a recording solved in windows (longer
+   than ``smoother_windows.above_s``, e.g. ``--duration 720``) the iterations of each window's
+   final solve. ``--set`` overrides are added to every variant (e.g.
+   ``--set smoother_windows.sweeps=1``, one forward sweep).
 
 Writes ``running_geometry.json`` / ``running_geometry.md``. Iterations are exact; CPU seconds are
 one run each on whatever load the machine has. Nothing is asserted here
@@ -44,7 +49,8 @@ from gnssmocap.estimator.problem import Problem, make_spec, stance_height_pairs
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.sim import SimConfig, simulate
 
-VARIANTS = {"constraint": ["terms.joints=constraint"], "penalty": ["terms.joints=penalty"], "ideal": ["terms.joints=constraint"]}
+VARIANTS = {"constraint": ["terms.joints=constraint"], "penalty": ["terms.joints=penalty"],
+            "calibrated": ["calibrate.lengths=on", "calibrate.mounts=on"], "ideal": ["terms.joints=constraint"]}
 
 
 def truth_problem(session, cfg: EstimatorConfig):
@@ -169,6 +175,8 @@ def estimate_row(session, over, tag) -> dict:
     row["acc_bias_error_max_mps2"] = float(max(np.abs(est.sensors[k].ba - session.truth.acc_bias_S[k]).max()
                                                for k in est.sensors))
     row["acc_bias_mps2"] = {k: np.round(v.ba, 3).tolist() for k, v in est.sensors.items()}
+    row["window_iterations"] = est.stats.extra.get("window_iterations")
+    row["windowed_calibration"] = est.stats.extra.get("windowed_calibration")
     return row
 
 
@@ -179,6 +187,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=240.0)
     ap.add_argument("--variants", default="constraint,penalty,ideal")
     ap.add_argument("--truth-only", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     a = ap.parse_args()
     sim = SimConfig(scenario="walking", seed=a.seed, duration_s=a.duration)
     session = simulate(sim)
@@ -191,7 +200,7 @@ def main() -> None:
         for v in a.variants.split(","):
             if v == "ideal":
                 ideal = ideal or simulate(SimConfig(scenario="walking", seed=a.seed, duration_s=a.duration, ideal_subject=True))
-            rows.append(estimate_row(ideal if v == "ideal" else session, VARIANTS[v], v))
+            rows.append(estimate_row(ideal if v == "ideal" else session, VARIANTS[v] + a.set, v))
             r = rows[-1]
             print(v, r["iterations"], r["passes"], r["cpu_s"], f"{r['pelvis_rmse_h_m']:.3f} / {r['pelvis_rmse_v_m']:.3f}",
                   f"run v {r['run_rmse_v_m']:.3f}", flush=True)
@@ -221,10 +230,10 @@ def main() -> None:
                   f"{u['false_flags']}, {u['flat_s_median']:.3f} |")
     if rows:
         md += ["", "## Estimates", "",
-               "| variant | iterations (passes) | CPU s | pelvis h / v m | walk h / v m | run h / v m (mean v) | knee deg | heading deg | dynamics cost | max bias error m/s^2 |",
+               "| variant | iterations (passes; per window) | CPU s | pelvis h / v m | walk h / v m | run h / v m (mean v) | knee deg | heading deg | dynamics cost | max bias error m/s^2 |",
                "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            md.append(f"| {r['variant']} | {r['iterations']} {r['passes']} | {r['cpu_s']} | {r['pelvis_rmse_h_m']:.3f} / "
+            md.append(f"| {r['variant']} | {r['iterations']} {r['passes'] or r['window_iterations']} | {r['cpu_s']} | {r['pelvis_rmse_h_m']:.3f} / "
                       f"{r['pelvis_rmse_v_m']:.3f} | {r['walk_rmse_h_m']:.3f} / {r['walk_rmse_v_m']:.3f} | "
                       f"{r['run_rmse_h_m']:.3f} / {r['run_rmse_v_m']:.3f} ({r['run_mean_v_m']:+.3f}) | "
                       f"{r['knee_flex_rmse_deg']:.3f} | {r['heading_rmse_deg']:.3f} | {r['cost_by_term'].get('dynamics', 0):.0f} | "

@@ -74,7 +74,7 @@ def run_calibrated_windows(session, pre, cfg, dims, set_name, sensor_segments, c
         est.stats.extra["calibration"] = report
     est.stats.extra["windowed_calibration"] = {
         "span_s": list(span), "instants": int(k_T), "calibrated": what, "status": est1.stats.status,
-        "iterations": int(est1.stats.iterations), "seconds": float(cal_s)}
+        "iterations": int(est1.stats.iterations), "wall_s": float(cal_s)}
     est.stats.iterations = int(est.stats.iterations) + int(est1.stats.iterations)
     if not est1.converged:
         est.stats.converged = False
