@@ -110,24 +110,33 @@ def error_map(z_bar: np.ndarray, n_sensors: int, n_extra: int = 0) -> np.ndarray
     return P
 
 
-def marginal_information(Lam: np.ndarray, A0: np.ndarray, n0: int, g: np.ndarray | None = None):
+def marginal_information(Lam: np.ndarray, A0: np.ndarray, n0: int, g: np.ndarray | None = None,
+                         N: np.ndarray | None = None):
     """Marginalise the first ``n0`` variables of the Gaussian ``1/2 d^T Lam d + g^T d`` subject
     to ``A0 d_0 = 0`` (module docstring): null-space projection, then the Schur complement.
+    ``N``: the null space of ``A0`` when the caller has it (``null_space(A0, n0)``); ``A0`` is
+    then not used. ``A0`` without rows: the unconstrained marginal (no projection).
 
     Returns ``(Lam_m, g_m)``, the information and gradient (at d = 0) of the remaining
     variables; ``Lam_m`` is symmetrised and projected onto the semi-definite cone.
     """
-    N = null_space(A0, n0)
-    L00 = N.T @ Lam[:n0, :n0] @ N
-    L0r = N.T @ Lam[:n0, n0:]
+    if N is None and A0.shape[0] == 0:  # N = I: the products by it are exact copies, skipped
+        L00, L0r = Lam[:n0, :n0], Lam[:n0, n0:]
+        g0 = None if g is None else g[:n0]
+    else:
+        N = null_space(A0, n0) if N is None else N
+        L00 = N.T @ Lam[:n0, :n0] @ N
+        L0r = N.T @ Lam[:n0, n0:]
+        g0 = None if g is None else N.T @ g[:n0]
     Lrr = Lam[n0:, n0:]
-    g0 = None if g is None else N.T @ g[:n0]
     C = _cholesky(0.5 * (L00 + L00.T))
     if C is not None:  # L00 = C C^T: L0r^T L00^-1 L0r = X^T X with X = C^-1 L0r
-        X = scipy.linalg.solve_triangular(C, L0r, lower=True)
+        # LAPACK's triangular solve itself (``scipy.linalg.solve_triangular``'s, without its
+        # argument checks: ~0.1 ms a call at these sizes)
+        X = scipy.linalg.lapack.dtrtrs(C, L0r, lower=1)[0]
         Lm = Lrr - X.T @ X
         if g is not None:
-            Y = scipy.linalg.solve_triangular(C, g0, lower=True)
+            Y = scipy.linalg.lapack.dtrtrs(C, g0, lower=1)[0]
     else:
         L00_inv = np.linalg.pinv(L00, rcond=1e-12, hermitian=True)
         Lm = Lrr - L0r.T @ L00_inv @ L0r

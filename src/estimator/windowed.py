@@ -151,7 +151,7 @@ def _pair_factors(problem, x: np.ndarray, p: np.ndarray):
     return vi, val[:, 0], jac[:, 0, :]
 
 
-def _keep_functionals(Lam, g, A0, n0, E):
+def _keep_functionals(Lam, g, A0, n0, E, N=None):
     """Marginalise the first ``n0`` variables of ``1/2 d^T Lam d + g^T d`` subject to
     ``A0 d_0 = 0`` except the linear functionals ``k = E^T d_0`` (E: n0 x m), which are kept:
     d_0 = N zeta over the constraints' null space N, zeta = U (U^T U)^-1 k + N_2 eta with
@@ -161,10 +161,11 @@ def _keep_functionals(Lam, g, A0, n0, E):
     The change of variables d = M (eta, rest, k) touches d_0 only (M = [[Be, 0, Bk], [0, I, 0]]),
     so its products are formed by blocks, never with M's identity part (the dense form
     ``M^T Lam M`` cost ~3x the arithmetic at the seam priors' ~200 columns; the same matrix
-    to round-off, tests/test_windowed.py)."""
-    N = null_space(A0, n0)
+    to round-off, tests/test_windowed.py). ``N``: the null space of ``A0`` when the caller
+    has it."""
+    N = null_space(A0, n0) if N is None else N
     if E.shape[1] == 0:  # the constrained marginal itself
-        return marginal_information(Lam, A0, n0, g=g)
+        return marginal_information(Lam, A0, n0, g=g, N=N)
     U = N.T @ E
     Bk = N @ U @ np.linalg.inv(U.T @ U)
     N2 = null_space(U.T, U.shape[0])
