@@ -120,3 +120,101 @@ def covariance_at(problem, x: np.ndarray, p: np.ndarray, j: int, prior) -> np.nd
     Lam, _, A = linearize_instant(problem, x, p, j, prior, False, last=True)
     N = _null_space(A, Lam.shape[0])
     return N @ np.linalg.pinv(N.T @ Lam @ N, rcond=1e-12, hermitian=True) @ N.T
+
+
+def marginalize_carrying_xspace(problem, x, p, n_elim, first_window, reverse, k0, reps, receiver):
+    """The seam prior with the stance heights carried, in its former form (main 446aa70,
+    ``windowed._marginalize_carrying``): every instant's marginal taken back to x-space
+    (``error_map``) and the next instant's prior mapped into its tangent space again
+    (``StepLinearization._tangent``), one instant's factors at a time. The reference for the
+    chain that stays in the tangent coordinates and forms the factors by chunks; returns
+    ``(prior, dropped, seam)`` as ``windowed.marginalize_span``."""
+    from gnssmocap.estimator.elimination import StepLinearization
+    from gnssmocap.estimator.windowed import _keep_functionals, _marginal_tail, _pair_factors
+
+    L = problem.layout
+    n = L.n_inst
+    S = L.per_step
+    order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
+    lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
+    vi, r, J = _pair_factors(problem, x, p)
+    ba0 = L.ba_off
+    n_ba = len(lin.idx_ba)
+    inst = np.where(vi < ba0, vi // S, -1)
+    sensor_of = {int(L.idx(sn, "p", 0)[2] % S): m for m, sn in enumerate(L.sensors)}
+    foot_of = {m: sn for m, sn in enumerate(L.sensors)}
+    slots = []
+    prior = lin.own_prior()
+    if prior is not None:
+        tail = lin.start.var_idx[0][S + n_ba :]
+        heights_spec = problem.spec.departure_heights if reverse else problem.spec.arrival_heights
+        for (foot, k), v in zip(heights_spec, tail):
+            rk = np.asarray(reps[foot])
+            kg = k + k0
+            far = rk[rk > kg][:1] if reverse else rk[rk < kg][-1:]
+            slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
+    n0 = lin.n0
+    near, far = (1, 0) if not reverse else (0, 1)
+    zi = np.r_[0:S, 2 * S : lin.n_cols]
+    ti = np.r_[0:n0, 2 * n0 : lin.n_tan]
+    for j in order_j:
+        i = j - 1 if reverse else j + 1
+        Lam, grad, A = lin.information(j, None)
+        nt = Lam.shape[0]
+        K = len(slots)
+        Le = np.zeros((nt + K, nt + K))
+        Le[:nt, :nt] = Lam
+        ge = np.r_[grad, np.zeros(K)]
+        if prior is not None:
+            zb, gp, Hp = prior
+            T = lin._tangent(j, i)
+            Tz = np.zeros((len(zi) + K, len(ti) + K))
+            Tz[: len(zi), : len(ti)] = T[np.ix_(zi, ti)]
+            Tz[len(zi) :, len(ti) :] = np.eye(K)
+            xz = np.concatenate([x[L.step_idx(j)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
+            te = np.r_[ti, nt + np.arange(K)]
+            Le[np.ix_(te, te)] += Tz.T @ Hp @ Tz
+            ge[te] += Tz.T @ (Hp @ (xz - zb) + gp)
+        slot_col = {v: nt + c for c, (_, _, v) in enumerate(slots)}
+        closing = []
+        for row in np.flatnonzero((inst[:, near] == j) & np.isin(vi[:, far], list(slot_col))):
+            c_here = 12 * sensor_of[int(vi[row, near] % S)] + 2
+            cols = (np.array([slot_col[int(vi[row, far])], c_here]) if not reverse
+                    else np.array([c_here, slot_col[int(vi[row, far])]]))
+            Le[np.ix_(cols, cols)] += np.outer(J[row], J[row])
+            ge[cols] += J[row] * r[row]
+            closing.append(slot_col[int(vi[row, far])] - nt)
+        opening = []
+        for row in np.flatnonzero((inst[:, far] == j) & ((inst[:, near] < 0) | (np.abs(inst[:, near] - j) > 1))):
+            m = sensor_of[int(vi[row, far] % S)]
+            if all(v != int(vi[row, far]) for _, _, v in opening):
+                opening.append((foot_of[m], j + k0, int(vi[row, far]), 12 * m + 2))
+        keep_old = [c for c in range(K) if c not in closing]
+        el = np.r_[0:n0, nt + np.array(closing, dtype=np.int64)]
+        rest = np.r_[n0:nt, nt + np.array(keep_old, dtype=np.int64)]
+        perm = np.r_[el, rest]
+        A0 = np.hstack([A[:, :n0], np.zeros((A.shape[0], len(closing)))])
+        E = np.zeros((len(el), len(opening)))
+        for c, o in enumerate(opening):
+            E[o[3], c] = 1.0
+        Lm, gm = _keep_functionals(Le[np.ix_(perm, perm)], ge[perm], A0, len(el), E)
+        slots = [slots[c] for c in keep_old] + [(f, k, v) for f, k, v, _ in opening]
+        z_bar = np.concatenate([x[L.step_idx(i)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
+        P0 = error_map(z_bar[: S + n_ba], lin.ns, L.extra_step)
+        Pm = np.zeros((P0.shape[0] + len(slots), P0.shape[1] + len(slots)))
+        Pm[: P0.shape[0], : P0.shape[1]] = P0
+        Pm[P0.shape[0] :, P0.shape[1] :] = np.eye(len(slots))
+        prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
+    a_r, b_r = receiver
+    seam, keep, dropped = [], [], 0
+    for c, (foot, k, _) in enumerate(slots):
+        rk = np.asarray(reps[foot])
+        other = rk[rk < k][-1:] if reverse else rk[rk > k][:1]
+        if len(other) and a_r <= other[0] < b_r:
+            seam.append((foot, int(other[0]) - a_r))
+            keep.append(c)
+        elif len(other):
+            dropped += 1
+    if len(keep) < len(slots):
+        prior = _marginal_tail(prior, S + n_ba, keep)
+    return prior, dropped, tuple(seam)

@@ -200,12 +200,12 @@ def test_kept_functionals_are_the_constrained_gaussians_marginal():
         np.testing.assert_allclose(gm, -ref @ (M @ mu), rtol=1e-7, atol=1e-9 * np.abs(gm).max())
 
 
-def _keep_functionals_dense(Lam, g, A0, n0, E):
+def _keep_functionals_dense(Lam, g, A0, n0, E, N=None):
     """The former form of ``_keep_functionals``: the change of variables M as a dense matrix,
     ``marginal_information(M^T Lam M)`` (the reference for the block form)."""
     from gnssmocap.estimator.elimination import marginal_information
 
-    N = null_space(A0, n0)
+    N = null_space(A0, n0) if N is None else N
     n = Lam.shape[0]
     if E.shape[1] == 0:
         M = np.zeros((n, N.shape[1] + n - n0))
@@ -492,3 +492,44 @@ def test_seam_prior_by_blocks_equals_the_dense_chain(noise_free, monkeypatch):
         np.testing.assert_array_equal(zn, zo)
         assert np.abs(Hn - Ho).max() <= 1e-9 * np.abs(Ho).max()
         assert np.abs(gn - go).max() <= 1e-9 * max(np.abs(go).max(), 1e-300)
+
+
+def test_seam_chain_in_tangent_coordinates_equals_the_x_space_chain(noise_free):
+    """The seam prior's chain (stance heights carried) kept in the eliminated instants' tangent
+    coordinates, its factors and null spaces formed by chunks, equals the former chain that took
+    every instant's marginal back to x-space and into the next one's tangent space
+    (tests/reference_elimination.py), forward and backward, with slots opened and closed on
+    the way: the same linearisation point and seam pairs, the information and gradient to
+    round-off (the chain's ~1e-16 per step, amplified along it)."""
+    from gnssmocap.estimator import windowed as W
+    from reference_elimination import marginalize_carrying_xspace
+
+    cfg = EstimatorConfig()
+    set_name, seg, chain = E.resolve_sensor_set(noise_free, cfg.sensor_set)
+    pre = preprocess(noise_free, E.preprocess_config(cfg, seg))
+    dims = BodyDimensions.from_height(noise_free.subject.height_m, noise_free.subject.segment_lengths_m or None)
+    reps = W._stance_reps(pre, seg)
+    s, e = 40, 100
+    pre_w = slice_preprocessed(pre, s, e)
+    pre_w.stance_reps = {f: r[(r >= s) & (r < e)] - s for f, r in reps.items()}
+    keep = {}
+    E.run_smoother(noise_free, pre_w, cfg, dims, set_name, seg, chain, keep=keep)
+    prob, x, p = keep["problem"], keep["x"].copy(), keep["p"]
+    # the quaternions off the unit sphere (as an unconverged window's can be by ~1e-4), by more:
+    # the coordinate change between two instants' tangent spaces is then not the identity
+    for sn in prob.layout.sensors:
+        x[prob.layout.idx(sn, "q")] *= 1.001
+    old_chunk = W.SEAM_CHUNK
+    try:
+        W.SEAM_CHUNK = 7  # chunks that end inside the span
+        for n_elim, reverse, receiver in ((40, False, (s + 40, e + 40)), (40, True, (s - 40, s + 20))):
+            new = marginalize_span(prob, x, p, n_elim, first_window=False, reverse=reverse, heights=(s, reps, receiver))
+            ref = marginalize_carrying_xspace(prob, x, p, n_elim, False, reverse, s, reps, receiver)
+            assert new[1:] == ref[1:]
+            (zn, gn, Hn), (zo, go, Ho) = new[0], ref[0]
+            np.testing.assert_array_equal(zn, zo)
+            assert len(zn) > prob.layout.per_step + 3 * len(prob.layout.sensors), "no stance height carried"
+            assert np.abs(Hn - Ho).max() <= 1e-9 * np.abs(Ho).max()
+            assert np.abs(gn - go).max() <= 1e-9 * np.abs(go).max()
+    finally:
+        W.SEAM_CHUNK = old_chunk

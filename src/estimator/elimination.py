@@ -66,6 +66,25 @@ def null_space(A: np.ndarray, n: int) -> np.ndarray:
     return scipy.linalg.null_space(A, rcond=1e-10)
 
 
+def null_spaces(As, n: int) -> list:
+    """``null_space(A, n)`` of each matrix in ``As``: the QR factorizations (and the rank
+    decisions' singular values) of those with one shape as one stacked call each (the same
+    LAPACK routine per matrix: bitwise ``null_space``'s), the others one by one."""
+    out: list = [None] * len(As)
+    by_shape: dict = {}
+    for k, A in enumerate(As):
+        if A.shape[0] == 0 or A.shape[0] >= n:
+            out[k] = null_space(A, n)
+        else:
+            by_shape.setdefault(A.shape, []).append(k)
+    for (r, _), ks in by_shape.items():
+        Q, R = np.linalg.qr(np.stack([As[k].T for k in ks]), mode="complete")
+        sv = np.linalg.svd(R[:, :r], compute_uv=False)
+        for a, k in enumerate(ks):
+            out[k] = Q[a, :, r:] if sv[a].min() > 1e-10 * sv[a].max() else scipy.linalg.null_space(As[k], rcond=1e-10)
+    return out
+
+
 #: reciprocal condition number (LAPACK's 1-norm estimate) above which a positive definite block
 #: is inverted through its Cholesky factor: its eigenvalues are then all far above the
 #: pseudo-inverse's cut (1e-12 of the largest; the estimate is within a factor n of the
@@ -373,6 +392,62 @@ class StepLinearization:
         Q = quat_tangents(self.xj[xc[:, None] + np.arange(4)])
         T[c[:, None, None] + np.arange(4)[None, :, None], t[:, None, None] + np.arange(3)[None, None, :]] = Q
         return T
+
+    def informations(self, js) -> list:
+        """``information(j)`` (no prior, with the neighbour) of each instant in ``js``, formed
+        together: one scatter (``np.bincount``) per stage for all of them instead of one per
+        instant and stage. Every entry sums the same contributions in the same order as
+        ``information``'s, so the result is bitwise the same; the per-instant form where
+        that one is not the scatter (the dense form, the observability constraint)."""
+        js = [int(j) for j in js]
+        rows = self._tangent_rows()
+        if rows is None or self.observability_constraint or not js:
+            return [self.information(j) for j in js]
+        nt, c = self.n_tan, len(js)
+        idx, wts, g_idx, g_w, cons = [], [], [], [], []
+        for kind, order, bounds, nb, inv, tcol, jac_t, val, G, fi, gr in rows:
+            per = [order[bounds[j] : bounds[j + 1]] for j in js]
+            counts = np.array([len(r) for r in per])
+            if not counts.sum():
+                continue
+            r = np.concatenate(per)
+            loc = np.repeat(np.arange(c), counts)  # each row's place in js
+            if kind == "constraint":
+                cons.append((r, loc, counts, tcol, jac_t))
+                continue
+            idx.append((fi[r] + (loc * nt * nt)[:, None, None]).ravel()), wts.append(G[r].ravel())
+            g_idx.append((tcol[r] + (loc * nt)[:, None]).ravel()), g_w.append(gr[r].ravel())
+
+        def gather(ii, ww, n):
+            if not ii:
+                return np.zeros(n)
+            return np.bincount(np.concatenate(ii), np.concatenate(ww), minlength=n)
+
+        Lam = gather(idx, wts, c * nt * nt).reshape(c, nt, nt)
+        grad = gather(g_idx, g_w, c * nt).reshape(c, nt)
+        A_parts = []
+        for r, loc, counts, tcol, jac_t in cons:
+            n_out, n_zt = jac_t.shape[1:]
+            if np.all(counts == counts[0]):
+                m = int(counts[0])
+                A = np.zeros((c, m * n_out, nt))
+                rr = np.broadcast_to(np.tile(np.arange(m * n_out).reshape(m, n_out, 1), (c, 1, 1)), (c * m, n_out, n_zt))
+                cc = np.broadcast_to(tcol[r][:, None, :], (c * m, n_out, n_zt))
+                ll = np.broadcast_to(loc[:, None, None], (c * m, n_out, n_zt))
+                np.add.at(A, (ll, rr, cc), jac_t[r])
+                A_parts.append(list(A))
+            else:  # instants with different numbers of rows: one by one
+                out, a = [], 0
+                for m in counts:
+                    rj = r[a : a + m]
+                    a += m
+                    A = np.zeros((m * n_out, nt))
+                    rr = np.broadcast_to(np.arange(m * n_out).reshape(m, n_out, 1), (m, n_out, n_zt))
+                    np.add.at(A, (rr, np.broadcast_to(tcol[rj][:, None, :], (m, n_out, n_zt))), jac_t[rj])
+                    out.append(A)
+                A_parts.append(out)
+        As = [np.vstack([parts[k] for parts in A_parts]) if A_parts else np.zeros((0, nt)) for k in range(c)]
+        return [(Lam[k], grad[k], As[k]) for k in range(c)]
 
     def information(self, j: int, prior=None, neighbour: bool = True):
         """``(Lam, g, A)`` of instant j's factors (plus ``prior``, ``(z_bar, g, H)`` in x-space

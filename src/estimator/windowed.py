@@ -60,7 +60,8 @@ from gnssmocap.estimator import interrupt
 from gnssmocap.estimator.estimate import Estimate, make_estimate, run_smoother
 
 from gnssmocap.estimator.assembly import irls_weight
-from gnssmocap.estimator.elimination import StepLinearization, error_map, marginal_information, null_space, psd_pinv
+from gnssmocap.estimator.elimination import (StepLinearization, error_map, marginal_information, null_space,
+                                              null_spaces, psd_pinv, quat_tangents)
 from gnssmocap.estimator.solve import SolveStats
 
 
@@ -72,6 +73,11 @@ from gnssmocap.estimator.solve import SolveStats
 #: are solved again in the next sweep anyway (measured: docs/solver.md, "Sweeps that stop where
 #: they converged"); a window whose second prior is missing is solved again, never skipped
 EAGER_PRIOR_MOVE_M = 0.01
+
+
+#: instants of a seam prior's chain whose factors and null spaces are formed together
+#: (``StepLinearization.informations``, ``elimination.null_spaces``): ~30 MB at 7 sensors
+SEAM_CHUNK = 100
 
 
 def use_windows(cfg, n_inst: int, T_s: float) -> bool:
@@ -185,6 +191,30 @@ def _keep_functionals(Lam, g, A0, n0, E, N=None):
     return marginal_information(Mt, np.zeros((0, ne)), ne, g=gt)
 
 
+def _quaternion_blocks(x, q_idx: np.ndarray, xj=None) -> np.ndarray:
+    """(n, 3, 3): per quaternion (x indices ``q_idx``, n x 4), the error map's block at
+    z_bar = x times the tangent map's at the Jacobians' point ``xj`` (``x`` unless first
+    estimates): 2 vec(q_bar^* (x) .) after q (x) Exp(.), i.e. |q|^2 I_3 when the two are one
+    quaternion (``elimination.error_map``, ``elimination.quat_tangents``)."""
+    w, a, b, c = x[q_idx].T
+    P = 2.0 * np.stack([np.stack([-a, w, c, -b], 1), np.stack([-b, -c, w, a], 1), np.stack([-c, b, -a, w], 1)], 1)
+    return P @ quat_tangents((x if xj is None else xj)[q_idx])
+
+
+def _congruence_blocks(Lm: np.ndarray, gm: np.ndarray, q_cols: np.ndarray, Mq: np.ndarray):
+    """``M^T Lm M`` and ``M^T gm`` for M the identity except the 3 x 3 blocks ``Mq`` (nb, 3, 3)
+    on the columns ``q_cols`` (3 nb, three consecutive entries per block): only those rows and
+    columns change, so O(n^2) instead of two dense products."""
+    nb = len(Mq)
+    Lt = Lm.copy()
+    Lt[:, q_cols] = (Lm[:, q_cols].reshape(-1, nb, 3).transpose(1, 0, 2) @ Mq).transpose(1, 0, 2).reshape(-1, 3 * nb)
+    Mt = Mq.transpose(0, 2, 1)
+    Lt[q_cols, :] = (Mt @ Lt[q_cols, :].reshape(nb, 3, -1)).reshape(3 * nb, -1)
+    gt = gm.copy()
+    gt[q_cols] = (Mt @ gm[q_cols].reshape(nb, 3, 1)).ravel()
+    return Lt, gt
+
+
 def marginalize_span(problem, x: np.ndarray, p: np.ndarray, n_elim: int, first_window: bool, reverse: bool = False,
                      heights=None):
     """``_marginalize_plain``, or with ``heights`` the stance-height pairs carried across the
@@ -235,15 +265,53 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
     near, far = (1, 0) if not reverse else (0, 1)  # the pair's end at the eliminated instant, its other end
     zi_all = np.r_[0:S, 2 * S : lin.n_cols]  # (x_j, ba) among the x-space columns
     ti_all = np.r_[0:n0, 2 * n0 : lin.n_tan]  # ... among the tangent columns
-    for j in order_j:
+    # the pairs by the instant of their near end (a slot may close there) and of their far end
+    # (one that reaches further than the neighbour opens a slot there), in row order
+    closes_at, opens_at = {}, {}
+    for row in np.flatnonzero(inst[:, near] >= 0):
+        closes_at.setdefault(int(inst[row, near]), []).append(int(row))
+    reach = (inst[:, near] < 0) | (np.abs(inst[:, near] - inst[:, far]) > 1)
+    for row in np.flatnonzero((inst[:, far] >= 0) & reach):
+        opens_at.setdefault(int(inst[row, far]), []).append(int(row))
+    # the quaternions' tangent columns among an instant's (3 per sensor)
+    q_t = (12 * np.arange(lin.ns)[:, None] + 6 + np.arange(3)).ravel()
+    tangent = None  # the chain's prior in the tangent coordinates of (x_j, ba, slots): (Lm, gm, z_bar)
+    # the instants' factors, their constraints' null spaces and the quaternion blocks of the
+    # coordinate change (``_quaternion_blocks``) formed a chunk of instants at a time
+    q_idx = np.stack([L.idx(sn, "q") for sn in L.sensors], axis=1)  # (instants, sensors, 4)
+    Mq_all = _quaternion_blocks(x, q_idx[order_j].reshape(-1, 4), lin.xj).reshape(len(order_j), lin.ns, 3, 3)
+    chunk: dict = {}
+    for a_j, j in enumerate(order_j):
+        if j not in chunk:
+            js = order_j[a_j : a_j + SEAM_CHUNK]
+            infos = lin.informations(js)
+            chunk = {jj: (info, N) for jj, info, N in zip(js, infos, null_spaces([A[:, :n0] for _, _, A in infos], n0))}
+        (Lam, grad, A), N = chunk[j]
         i = j - 1 if reverse else j + 1
-        Lam, grad, A = lin.information(j, None)
         nt = Lam.shape[0]
         K = len(slots)
         Le = np.zeros((nt + K, nt + K))
         Le[:nt, :nt] = Lam
         ge = np.r_[grad, np.zeros(K)]
-        if prior is not None:
+        te = np.r_[ti_all, nt + np.arange(K)]
+        if tangent is not None:
+            # the previous step's marginal, left in its error coordinates e = P (z - z_bar) at
+            # z_bar = (x_j, ba, slots): in instant j's tangent coordinates it is e = M d with
+            # M = P T, the identity but for each quaternion's 3 x 3 block (|q|^2 I_3 at the
+            # unit quaternion), so M^T Lm M and M^T gm (the x-space form's T^T (P^T Lm P) T,
+            # whose gradient term H (x_j - z_bar) is zero there) cost O(n^2), not four
+            # dense products (the x-space prior is formed once, after the last instant)
+            Lm_p, gm_p, _ = tangent
+            Lt, gt = _congruence_blocks(Lm_p, gm_p, q_t, Mq_all[a_j])
+            # Le[te, te] += Lt, te = (x_j, ba, slots) = (0:n0, 2 n0:nt, nt:nt + K), by blocks
+            nb = nt - 2 * n0 + K  # (ba, slots)
+            Le[:n0, :n0] += Lt[:n0, :n0]
+            Le[:n0, 2 * n0 :] += Lt[:n0, n0:]
+            Le[2 * n0 :, :n0] += Lt[n0:, :n0]
+            Le[2 * n0 :, 2 * n0 :] += Lt[n0 : n0 + nb, n0:]
+            ge[:n0] += gt[:n0]
+            ge[2 * n0 :] += gt[n0:]
+        elif prior is not None:  # the window's own prior (x-space, at its own point)
             zb, gp, Hp = prior
             T = lin._tangent(j, i)
             zi, ti = zi_all, ti_all
@@ -251,13 +319,14 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
             Tz[: len(zi), : len(ti)] = T[np.ix_(zi, ti)]
             Tz[len(zi) :, len(ti) :] = np.eye(K)
             xz = np.concatenate([x[L.step_idx(j)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
-            te = np.r_[ti, nt + np.arange(K)]
             Le[np.ix_(te, te)] += Tz.T @ Hp @ Tz
             ge[te] += Tz.T @ (Hp @ (xz - zb) + gp)
         slot_col = {v: nt + c for c, (_, _, v) in enumerate(slots)}
         closing = []
         # pairs ending here whose other end is a slot: their factor, and the slot eliminated
-        for row in np.flatnonzero((inst[:, near] == j) & np.isin(vi[:, far], list(slot_col))):
+        for row in closes_at.get(j, ()):
+            if int(vi[row, far]) not in slot_col:
+                continue
             c_here = 12 * sensor_of[int(vi[row, near] % S)] + 2  # the sensor's dp_z among instant j's
             cols = np.array([slot_col[int(vi[row, far])], c_here]) if not reverse else np.array([c_here, slot_col[int(vi[row, far])]])
             Jr = J[row]
@@ -266,23 +335,33 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
             closing.append(slot_col[int(vi[row, far])] - nt)
         # pairs starting here that reach further than the neighbour: a new slot
         opening = []
-        for row in np.flatnonzero((inst[:, far] == j) & ((inst[:, near] < 0) | (np.abs(inst[:, near] - j) > 1))):
+        for row in opens_at.get(j, ()):
             m = sensor_of[int(vi[row, far] % S)]
             if all(v != int(vi[row, far]) for _, _, v in opening):
                 opening.append((foot_of[m], j + k0, int(vi[row, far]), 12 * m + 2))
         keep_old = [c for c in range(K) if c not in closing]
-        el = np.r_[0:n0, nt + np.array(closing, dtype=np.int64)]
-        rest = np.r_[n0:nt, nt + np.array(keep_old, dtype=np.int64)]
-        perm = np.r_[el, rest]
-        A0 = np.hstack([A[:, :n0], np.zeros((A.shape[0], len(closing)))])
-        E = np.zeros((len(el), len(opening)))
+        if closing:  # the closing slots eliminated with the instant: unconstrained
+            el = np.r_[0:n0, nt + np.array(closing, dtype=np.int64)]
+            rest = np.r_[n0:nt, nt + np.array(keep_old, dtype=np.int64)]
+            perm = np.r_[el, rest]
+            Le, ge = Le[np.ix_(perm, perm)], ge[perm]
+            nc = len(closing)
+            Nc = np.zeros((n0 + nc, N.shape[1] + nc))  # block_diag(N, I): the null space of [A_0, 0]
+            Nc[:n0, : N.shape[1]] = N
+            Nc[n0:, N.shape[1] :] = np.eye(nc)
+            N = Nc
+        n_el = n0 + len(closing)
+        E = np.zeros((n_el, len(opening)))
         for c, o in enumerate(opening):
             E[o[3], c] = 1.0
-        Lm, gm = _keep_functionals(Le[np.ix_(perm, perm)], ge[perm], A0, len(el), E)
+        Lm, gm = _keep_functionals(Le, ge, None, n_el, E, N=N)
         slots = [slots[c] for c in keep_old] + [(f, k, v) for f, k, v, _ in opening]
         z_bar = np.concatenate([x[L.step_idx(i)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
+        tangent = (Lm, gm, z_bar)
+    if tangent is not None:  # the x-space form (``error_map``; block_diag(P0, I) with the slots)
+        Lm, gm, z_bar = tangent
         P0 = error_map(z_bar[: S + n_ba], lin.ns, L.extra_step)
-        Pm = np.zeros((P0.shape[0] + len(slots), P0.shape[1] + len(slots)))  # block_diag(P0, I)
+        Pm = np.zeros((P0.shape[0] + len(slots), P0.shape[1] + len(slots)))
         Pm[: P0.shape[0], : P0.shape[1]] = P0
         Pm[P0.shape[0] :, P0.shape[1] :] = np.eye(len(slots))
         prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
