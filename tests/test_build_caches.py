@@ -103,3 +103,46 @@ def test_the_estimate_command_does_not_load_the_receiver_decoders():
             "print(sorted(m for m in ('pyubx2', 'pynmeagps', 'scipy.stats') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "[]"
+
+
+def _nlp_with_pairs(pairs, late):
+    """``_nlp``'s problem plus a cost stage on pairs of states (``pairs``: rows of two x
+    indices; a window's stance-height pairs), assembled with it as a late stage or not."""
+    base, x, p, lam = _nlp()
+    z = ca.SX.sym("z", 2)
+    th = ca.SX.sym("th", 1)
+    F = ca.Function("pair", [z, th], [ca.vertcat((z[1] - z[0]) / th[0], 0.1 * z[0] * z[1])])
+    var = np.asarray(pairs, dtype=np.int64)
+    par = base.n_p + np.arange(len(var))[:, None]
+    stages = base.stages + [A.Stage("pairs", "pairs", "cost", F, var, par)]
+    p2 = np.r_[p, 0.5 + 0.1 * np.arange(len(var))]
+    return A.AssembledNLP(base.n_x, base.n_p + len(var), stages, late_stages=("pairs",) if late else ()), x, p2, lam
+
+
+def test_late_stages_are_summed_apart_and_share_the_other_stages_patterns(monkeypatch):
+    """A stage assembled late (``AssembledNLP(late_stages=)``: a window's stance-height pairs)
+    gives the problem assembled in one piece: the same patterns and derivatives to round-off;
+    and a second problem whose late stage sits elsewhere takes every other pattern from the
+    cache (none of the other stages' patterns is built again, none of the late ones is kept)."""
+    A._PATTERN_CACHE.clear()
+    one, x, p, lam = _nlp_with_pairs([[1, 9], [9, 21], [30, 41]], late=False)
+    split, *_ = _nlp_with_pairs([[1, 9], [9, 21], [30, 41]], late=True)
+    (d1, sp1), (d2, sp2) = _derivatives(one, x, p, lam), _derivatives(split, x, p, lam)
+    assert sp1[0] == sp2[0] and sp1[1] == sp2[1]
+    for a, b in zip(d1, d2):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13 * np.abs(b).max())
+    n_cached = len(A._PATTERN_CACHE)
+    built = []
+    real_ccs, real_sum = A._ccs_uncached, A._sum_matrix_uncached
+    monkeypatch.setattr(A, "_ccs_uncached", lambda *a: built.append(len(a[2])) or real_ccs(*a))
+    monkeypatch.setattr(A, "_sum_matrix_uncached", lambda *a: built.append(len(a[1])) or real_sum(*a))
+    moved, x3, p3, lam3 = _nlp_with_pairs([[3, 11], [11, 25]], late=True)
+    assert len(A._PATTERN_CACHE) == n_cached
+    # only the late stage's entries built: its 2 rows' gradient (2 x 2), Hessian (2 x 3 entries)
+    assert sorted(built) == [4, 6, 6]
+    monkeypatch.undo()
+    ref, *_ = _nlp_with_pairs([[3, 11], [11, 25]], late=False)
+    (d3, sp3), (d4, sp4) = _derivatives(moved, x3, p3, lam3), _derivatives(ref, x3, p3, lam3)
+    assert sp3[1] == sp4[1]
+    for a, b in zip(d3, d4):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13 * np.abs(b).max())

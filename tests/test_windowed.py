@@ -533,3 +533,23 @@ def test_seam_chain_in_tangent_coordinates_equals_the_x_space_chain(noise_free):
             assert np.abs(gn - go).max() <= 1e-9 * np.abs(go).max()
     finally:
         W.SEAM_CHUNK = old_chunk
+
+
+@pytest.mark.slow
+def test_windows_assembled_with_late_pairs_give_the_one_piece_estimate(noise_free, monkeypatch):
+    """The windows' problems assembled with their stance-height pairs and seam priors apart
+    (``problem.WINDOW_LATE_STAGES``: the other stages' patterns shared by the windows of one
+    length) give the estimate of the windows assembled in one piece, to IPOPT's round-off."""
+    from gnssmocap.estimator import problem as P
+
+    cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=replace(SMALL_EVERY, sweeps=2))
+    E._PROBLEMS.clear()
+    split = api.estimate(noise_free, cfg)
+    monkeypatch.setattr(P, "WINDOW_LATE_STAGES", ())
+    E._PROBLEMS.clear()
+    whole = api.estimate(noise_free, cfg)
+    E._PROBLEMS.clear()
+    assert split.stats.extra["solves"] == whole.stats.extra["solves"]
+    for sn in split.sensors:
+        d = np.abs(split.sensors[sn].p_L - whole.sensors[sn].p_L).max()
+        assert d < 1e-7, (sn, d)

@@ -419,13 +419,23 @@ class AssembledNLP:
     ``term_cost`` (a Function ``(x, p) -> cost per term``), ``g_fun``.
     """
 
-    def __init__(self, n_x: int, n_p: int, stages: list[Stage], hessian: str = "exact", functions=None):
+    def __init__(self, n_x: int, n_p: int, stages: list[Stage], hessian: str = "exact", functions=None,
+                 late_stages: tuple = ()):
         """``functions``: optional ``derivs -> {i: [value, gradient, Hessian(, residual
-        Jacobian)]}`` giving drop-in replacements (compiled ones) before the one assembly."""
+        Jacobian)]}`` giving drop-in replacements (compiled ones) before the one assembly.
+
+        ``late_stages``: names of cost stages whose gradient and Hessian entries are summed
+        apart from the others' and added after (``_build``): the others' index maps (sparsity
+        patterns, summation matrices: ~40 % of a build) are then those of every problem with
+        the same other stages, and come from the pattern cache (``_PATTERN_CACHE``) — a
+        windowed smoother's windows of one length differ in their stance-height pairs and
+        seam priors only. The same NLP (the same patterns; an entry that both groups write
+        is summed in another order, i.e. equal to round-off)."""
         if hessian not in ("exact", "gauss-newton"):
             raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
         self.n_x = int(n_x)
         self.n_p = int(n_p)
+        self.late_stages = tuple(late_stages)
         self.stages = [s for s in stages if s.n_inst > 0]
         self.hessian = hessian
         for s in self.stages:
@@ -450,11 +460,17 @@ class AssembledNLP:
         f_parts, grad_parts, grad_targets = [], [], []
         g_parts, jnz_parts, j_rows, j_cols = [], [], [], []
         h_parts, h_rows, h_cols = [], [], []
+        grad_late, h_late = [], []  # per part: from a ``late_stages`` stage
         lbg, ubg = [], []
         g_off = 0
+        n_base = 0  # the x entries the other stages touch: [0, n_base)
         for d in self.derivs:
             s = d.stage
             n = s.n_inst
+            late = s.name in self.late_stages and s.kind != "constraint"
+            if not late:
+                n_base = max(n_base, int(s.var_idx.max(initial=-1)) + 1)
+            n_grad, n_h = len(grad_parts), len(h_parts)
             Z = ca.reshape(X[s.var_idx.ravel().tolist()], s.var_idx.shape[1], n)
             TH = ca.reshape(P[s.par_idx.ravel().tolist()], s.par_idx.shape[1], n) if s.par_idx.shape[1] else ca.MX(0, n)
             if s.kind == "quadratic":
@@ -478,6 +494,8 @@ class AssembledNLP:
                 gj = s.var_idx[:, d.hess_j].ravel()
                 h_rows.append(np.minimum(gi, gj))
                 h_cols.append(np.maximum(gi, gj))
+                grad_late += [late] * (len(grad_parts) - n_grad)
+                h_late += [late] * (len(h_parts) - n_h)
                 continue
             fmap = d.f_grad.map(n, "serial")
             _, gnz = fmap(Z, TH)
@@ -509,11 +527,27 @@ class AssembledNLP:
                 gj = s.var_idx[:, d.hess_j].ravel()
                 h_rows.append(np.minimum(gi, gj))
                 h_cols.append(np.maximum(gi, gj))
+            grad_late += [late] * (len(grad_parts) - n_grad)
+            h_late += [late] * (len(h_parts) - n_h)
 
         f = ca.sum1(ca.vertcat(*f_parts)) if f_parts else ca.MX(0)
-        if grad_parts:
+        split = any(grad_late) or any(h_late)
+        if not split:
+            n_base = self.n_x
+        if grad_parts and not split:
             S = _sum_matrix(self.n_x, np.concatenate(grad_targets))
             grad = ca.mtimes(S, ca.vertcat(*grad_parts))
+        elif grad_parts:  # the other stages' sum (its matrix from the cache), then the late ones'
+            grad = ca.MX(self.n_x, 1)
+            for flag in (False, True):
+                ks = [k for k, fl in enumerate(grad_late) if fl == flag]
+                if not ks:
+                    continue
+                tg = np.concatenate([grad_targets[k] for k in ks])
+                n_rows = self.n_x if flag else n_base
+                S = _sum_matrix_uncached(n_rows, tg) if flag else _sum_matrix(n_rows, tg)
+                part = ca.mtimes(S, ca.vertcat(*[grad_parts[k] for k in ks]))
+                grad = grad + (part if n_rows == self.n_x else ca.vertcat(part, ca.MX(self.n_x - n_rows, 1)))
         else:
             grad = ca.MX(self.n_x, 1)
         g = ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)
@@ -521,22 +555,39 @@ class AssembledNLP:
         if jnz_parts:
             rows = np.concatenate(j_rows)
             cols = np.concatenate(j_cols)
-            spJ, where = _ccs(self.n_g, self.n_x, rows, cols)
+            spJ, where = _ccs(self.n_g, n_base, rows, cols)
             if spJ.nnz() != len(rows):
                 raise AssertionError("two constraint stages wrote the same Jacobian entry")
             perm = np.empty(len(where), dtype=np.int64)
             perm[where] = np.arange(len(where))
             jcat = ca.vertcat(*jnz_parts)
             J = ca.sparsity_cast(jcat[perm.tolist()], spJ)
+            if n_base < self.n_x:
+                J = ca.horzcat(J, ca.MX(self.n_g, self.n_x - n_base))
         else:
             J = ca.MX(self.n_g, self.n_x)
 
-        if h_parts:
+        if h_parts and not split:
             rows = np.concatenate(h_rows)
             cols = np.concatenate(h_cols)
             spH, where = _ccs(self.n_x, self.n_x, rows, cols)
             B = _sum_matrix(spH.nnz(), where)
             H = ca.sparsity_cast(ca.mtimes(B, ca.vertcat(*h_parts)), spH)
+        elif h_parts:  # as the gradient: the other stages' block (cached patterns) plus the late ones'
+            H = ca.MX(self.n_x, self.n_x)
+            for flag in (False, True):
+                ks = [k for k, fl in enumerate(h_late) if fl == flag]
+                if not ks:
+                    continue
+                rows = np.concatenate([h_rows[k] for k in ks])
+                cols = np.concatenate([h_cols[k] for k in ks])
+                n_h = self.n_x if flag else n_base
+                spH, where = _ccs_uncached(n_h, n_h, rows, cols) if flag else _ccs(n_h, n_h, rows, cols)
+                B = _sum_matrix_uncached(spH.nnz(), where) if flag else _sum_matrix(spH.nnz(), where)
+                part = ca.sparsity_cast(ca.mtimes(B, ca.vertcat(*[h_parts[k] for k in ks])), spH)
+                if n_h < self.n_x:
+                    part = ca.diagcat(part, ca.MX(self.n_x - n_h, self.n_x - n_h))
+                H = H + part
         else:
             H = ca.MX(self.n_x, self.n_x)
         self.hess_sparsity = H.sparsity()

@@ -76,6 +76,12 @@ def _contact_sigma(sig, pre, sensor: str, ks: np.ndarray) -> np.ndarray:
     return out
 
 
+#: the stages of a windowed smoother's window that differ between windows of one length (their
+#: stance-height pairs, their seam priors and the pairs across the seams): assembled apart
+#: (``AssembledNLP(late_stages=)``); () assembles every window as one piece
+WINDOW_LATE_STAGES = ("stance_height", "arrival", "departure")
+
+
 class Problem:
     """The NLP of one :class:`ProblemSpec`, built once; solved many times with new parameters."""
 
@@ -93,7 +99,12 @@ class Problem:
         self.params = ParamLayout()
         self.stages: list[Stage] = []
         self._build_stages()
-        self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian, functions=functions)
+        # a window's problem (a seam prior on either end): the stance-height pairs and the seam
+        # priors summed apart, so that the other stages' index maps are shared by the windows
+        # of one length (``AssembledNLP(late_stages=)``)
+        late = WINDOW_LATE_STAGES if (spec.arrival_prior or spec.departure_prior) else ()
+        self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian, functions=functions,
+                                late_stages=late)
         # the time blocks of the decision vector (instants x states per instant; the constants
         # after them), for the Gauss-Newton backend's structured step
         self.nlp.instant_blocks = (self.layout.n_inst, self.layout.per_step)
