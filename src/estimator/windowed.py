@@ -237,7 +237,14 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
     at the later one, where the slot is eliminated with the instant; a stance whose pair reaches
     further than the next instant opens a slot, the foot's sensor height kept out of the
     instant's elimination (``_keep_functionals``). The slots open at the seam are the pairs
-    across it: the receiving window's ``arrival_heights`` (``departure_heights`` backward)."""
+    across it: the receiving window's ``arrival_heights`` (``departure_heights`` backward).
+
+    Between two instants the chain's prior stays in the eliminated instant's error
+    coordinates (the x-space prior, ``error_map``, is formed once, after the last instant):
+    the former form's x-space round trip per instant cost four dense ~115-column products;
+    the same prior to round-off (tests/test_windowed.py against the former chain,
+    tests/reference_elimination.py; docs/solver.md, "The seam prior's chain and the window's
+    assembly")."""
     L = problem.layout
     n = L.n_inst
     S = L.per_step
