@@ -496,7 +496,8 @@ def test_seam_prior_by_blocks_equals_the_dense_chain(noise_free, monkeypatch):
 
 def test_seam_chain_in_tangent_coordinates_equals_the_x_space_chain(noise_free):
     """The seam prior's chain (stance heights carried) kept in the eliminated instants' tangent
-    coordinates, its factors and null spaces formed by chunks, equals the former chain that took
+    coordinates, its factors and null spaces formed by chunks (those bitwise the per-instant
+    ones: ``StepLinearization.informations``, ``elimination.null_spaces``), equals the former chain that took
     every instant's marginal back to x-space and into the next one's tangent space
     (tests/reference_elimination.py), forward and backward, with slots opened and closed on
     the way: the same linearisation point and seam pairs, the information and gradient to
@@ -519,6 +520,18 @@ def test_seam_chain_in_tangent_coordinates_equals_the_x_space_chain(noise_free):
     # the coordinate change between two instants' tangent spaces is then not the identity
     for sn in prob.layout.sensors:
         x[prob.layout.idx(sn, "q")] *= 1.001
+    # the chunked factors and null spaces are the per-instant ones, bitwise
+    from gnssmocap.estimator.elimination import null_spaces
+
+    lin = StepLinearization(prob, x, p, list(range(12)), first_window=False)
+    js = [5, 3, 4, 0, 11]
+    chunked = lin.informations(js)
+    for j, got in zip(js, chunked):
+        for a, b in zip(got, lin.information(j)):
+            np.testing.assert_array_equal(a, b)
+    n0 = lin.n0
+    for got, (_, _, A) in zip(null_spaces([A[:, :n0] for _, _, A in chunked], n0), chunked):
+        np.testing.assert_array_equal(got, null_space(A[:, :n0], n0))
     old_chunk = W.SEAM_CHUNK
     try:
         W.SEAM_CHUNK = 7  # chunks that end inside the span
