@@ -553,15 +553,22 @@ def test_windows_assembled_with_late_pairs_give_the_one_piece_estimate(noise_fre
     """The windows' problems assembled with their stance-height pairs and seam priors apart
     (``problem.WINDOW_LATE_STAGES``: the other stages' patterns shared by the windows of one
     length) give the estimate of the windows assembled in one piece, to IPOPT's round-off."""
+    from gnssmocap.estimator import assembly as A
     from gnssmocap.estimator import problem as P
 
+    seen = []
+    build = A.AssembledNLP._build
+    monkeypatch.setattr(A.AssembledNLP, "_build", lambda self: (seen.append(self.late_stages), build(self))[1])
     cfg = EstimatorConfig(gnss_rule="exact", smoother_windows=replace(SMALL_EVERY, sweeps=2))
     E._PROBLEMS.clear()
     split = api.estimate(noise_free, cfg)
+    assert seen and all(late == P.WINDOW_LATE_STAGES for late in seen)
     monkeypatch.setattr(P, "WINDOW_LATE_STAGES", ())
+    seen.clear()
     E._PROBLEMS.clear()
     whole = api.estimate(noise_free, cfg)
     E._PROBLEMS.clear()
+    assert seen and not any(seen)
     assert split.stats.extra["solves"] == whole.stats.extra["solves"]
     for sn in split.sensors:
         d = np.abs(split.sensors[sn].p_L - whole.sensors[sn].p_L).max()

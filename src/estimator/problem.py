@@ -16,6 +16,9 @@ The structure lives in ``estimator/spec.py`` and the stages' CasADi functions in
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import casadi as ca
 import numpy as np
 
@@ -78,8 +81,21 @@ def _contact_sigma(sig, pre, sensor: str, ks: np.ndarray) -> np.ndarray:
 
 #: the stages of a windowed smoother's window that differ between windows of one length (their
 #: stance-height pairs, their seam priors and the pairs across the seams): assembled apart
-#: (``AssembledNLP(late_stages=)``); () assembles every window as one piece
+#: (``AssembledNLP(late_stages=)``) inside ``window_assembly``; () assembles every window as one piece
 WINDOW_LATE_STAGES = ("stance_height", "arrival", "departure")
+_LATE_STAGES: contextvars.ContextVar = contextvars.ContextVar("late_stages", default=())
+
+
+@contextlib.contextmanager
+def window_assembly():
+    """Problems built inside (``estimator.windowed``'s window solves) assemble
+    ``WINDOW_LATE_STAGES`` apart from their other stages; elsewhere (the full-horizon smoother,
+    the filter, exported solvers) every problem is assembled in one piece as before."""
+    token = _LATE_STAGES.set(tuple(WINDOW_LATE_STAGES))
+    try:
+        yield
+    finally:
+        _LATE_STAGES.reset(token)
 
 
 class Problem:
@@ -99,10 +115,10 @@ class Problem:
         self.params = ParamLayout()
         self.stages: list[Stage] = []
         self._build_stages()
-        # a window's problem (a seam prior on either end): the stance-height pairs and the seam
+        # a windowed smoother's window (``window_assembly``): the stance-height pairs and the seam
         # priors summed apart, so that the other stages' index maps are shared by the windows
         # of one length (``AssembledNLP(late_stages=)``)
-        late = WINDOW_LATE_STAGES if (spec.arrival_prior or spec.departure_prior) else ()
+        late = _LATE_STAGES.get()
         self.nlp = AssembledNLP(self.layout.n_x, self.params.n_p, self.stages, hessian=spec.hessian, functions=functions,
                                 late_stages=late)
         # the time blocks of the decision vector (instants x states per instant; the constants

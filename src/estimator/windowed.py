@@ -60,6 +60,7 @@ from gnssmocap.estimator import interrupt
 from gnssmocap.estimator.estimate import Estimate, make_estimate, run_smoother
 
 from gnssmocap.estimator.assembly import irls_weight
+from gnssmocap.estimator.problem import window_assembly
 from gnssmocap.estimator.elimination import (StepLinearization, error_map, marginal_information, null_space,
                                               null_spaces, psd_pinv, quat_tangents)
 from gnssmocap.estimator.solve import SolveStats
@@ -481,10 +482,13 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 "departure": departure_heights[w] if departure is not None else ()}
         keep: dict = {}
         try:
-            est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
-                                 t_start=t0, codegen=codegen, arrival=arrival, departure=departure,
-                                 warm_start=_with_seam_heights(warm, arrival, departure, seam), keep=keep,
-                                 resume=resume_from(w), seam_heights=seam)
+            # the window's varying stages assembled apart: the others' patterns shared by the
+            # windows of one length (``problem.window_assembly``)
+            with window_assembly():
+                est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
+                                     t_start=t0, codegen=codegen, arrival=arrival, departure=departure,
+                                     warm_start=_with_seam_heights(warm, arrival, departure, seam), keep=keep,
+                                     resume=resume_from(w), seam_heights=seam)
         except interrupt.Interrupted as stop:
             pieces = _pieces(bounds, sols, K1, upto=w)
             raise interrupt.Interrupted(stop.signum, _stitch_partial(pieces, stop, s, pre, cfg, dims, set_name,
