@@ -567,3 +567,18 @@ def test_windows_assembled_with_late_pairs_give_the_one_piece_estimate(noise_fre
     for sn in split.sensors:
         d = np.abs(split.sensors[sn].p_L - whole.sensors[sn].p_L).max()
         assert d < 1e-7, (sn, d)
+
+
+def test_two_stance_height_pairs_opening_at_one_eliminated_instant():
+    """A 16 s noise-free walk in 8 s windows (3 s overlap): an eliminated instant of a seam where
+    two stance-height pairs open at once (the carried-heights chain kept a list of 4-tuples and
+    unpacked 3 of them: a ValueError before). The windows reproduce the full solve."""
+    s = simulate(SimConfig(ideal_subject=True, scenario="walking", seed=3, noise_free=True, still_s=4.0,
+                           duration_s=16.0))
+    win = api.estimate(s, EstimatorConfig(gnss_rule="exact",
+                                          smoother_windows=SmootherWindows(above_s=1.0, length_s=8.0, overlap_s=3.0)))
+    full = api.estimate(s, EstimatorConfig(gnss_rule="exact", smoother_windows=SmootherWindows(above_s=0.0)))
+    assert win.converged and full.converged, (win.stats.status, full.stats.status)
+    assert len(win.stats.extra["windows"]) == 3
+    for seg in ("pelvis", "foot_l", "foot_r"):
+        assert np.linalg.norm(full.segments[seg].p_L - win.segments[seg].p_L, axis=1).max() < 1e-3, seg

@@ -345,7 +345,7 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
         opening = []
         for row in opens_at.get(j, ()):
             m = sensor_of[int(vi[row, far] % S)]
-            if all(v != int(vi[row, far]) for _, _, v in opening):
+            if all(o[2] != int(vi[row, far]) for o in opening):
                 opening.append((foot_of[m], j + k0, int(vi[row, far]), 12 * m + 2))
         keep_old = [c for c in range(K) if c not in closing]
         if closing:  # the closing slots eliminated with the instant: unconstrained
