@@ -88,6 +88,80 @@ def memory(horizons, out: Path, tmp: Path) -> None:
     (out / "memory.md").write_text("\n".join(lines) + "\n")
 
 
+def _wrap_run(S, log):
+    """``solve.run`` recording, per IPOPT pass, its iterations and status and IPOPT's own
+    iteration history (``solver.stats()["iterations"]``): the start's and the end's objective,
+    primal and dual infeasibility, the inertia regularisation per iteration and the primal step
+    sizes, whether the pass was warm started from multipliers -- what a resumed solve spends its
+    iterations on."""
+    f = S.run
+
+    def g(solver, nlp, x0, p, *args, **kw):
+        t0, c0 = time.perf_counter(), time.process_time()
+        r = f(solver, nlp, x0, p, *args, **kw)
+        d = {"what": "ipopt", "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+             "iterations": r[3].iterations, "status": r[3].status, "duals_given": kw.get("lam_g0") is not None,
+             "cost": r[3].cost}
+        try:
+            it = solver.stats().get("iterations", {})
+        except Exception:  # the Gauss-Newton backend
+            it = {}
+        if it:
+            d.update(obj0=float(it["obj"][0]), inf_pr0=float(it["inf_pr"][0]), inf_du0=float(it["inf_du"][0]),
+                     inf_du_end=float(it["inf_du"][-1]), reg=[float(v) for v in it["regularization_size"]],
+                     alpha_pr=[float(v) for v in it["alpha_pr"]], obj=[float(v) for v in it["obj"]],
+                     inf_du=[float(v) for v in it["inf_du"]], mu0=float(it["mu"][0]))
+        log.append(d)
+        return r
+
+    S.run = g
+    return f
+
+
+def _wrap_window(W, log):
+    """``windowed.run_smoother`` (one window solve) marked in the log: whether it resumed, which
+    seam priors it had; the passes logged after it are its."""
+    f = W.run_smoother
+
+    def g(*args, **kw):
+        log.append({"what": "window solve", "wall_s": 0.0, "cpu_s": 0.0, "resume": kw.get("resume") is not None,
+                    "duals": (kw.get("resume") or {}).get("lam") is not None,
+                    "arrival": kw.get("arrival") is not None, "departure": kw.get("departure") is not None})
+        return f(*args, **kw)
+
+    W.run_smoother = g
+    return f
+
+
+def solve_table(log, resolves) -> list[str]:
+    """Per window solve: resumed or not, its passes' iterations, the start's cost against the
+    end's, the start's dual infeasibility, inertia corrections; with the windowed smoother's
+    ``resolves`` ([sweep, window, prior step, move]) for the later sweeps' solves."""
+    solves, cur = [], None
+    for d in log:
+        if d["what"] == "window solve":
+            cur = {"head": d, "passes": []}
+            solves.append(cur)
+        elif d["what"] == "ipopt" and cur is not None:
+            cur["passes"].append(d)
+    later = iter(r for r in (resolves or []) if r[3] is not None)
+    lines = ["| solve | resumed (duals) | prior step | move m | passes' iterations | start cost | end cost | "
+             "start inf_du | inertia corrections | primal steps < 1 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for i, sv in enumerate(solves):
+        h = sv["head"]
+        r = next(later) if h["resume"] else None
+        ps = sv["passes"]
+        its = "+".join(str(p["iterations"]) for p in ps)
+        p0 = ps[0] if ps else {}
+        reg = sum(sum(1 for v in p.get("reg", [])[1:] if v > 0) for p in ps)
+        short = sum(sum(1 for v in p.get("alpha_pr", [])[1:] if v < 1) for p in ps)
+        lines.append(f"| {i + 1} | {'yes' if h['resume'] else 'no'} ({'yes' if h['duals'] else 'no'}) | "
+                     f"{'-' if r is None else f'{r[2]:.3g}'} | {'-' if r is None else f'{r[3]:.3f}'} | {its} | "
+                     f"{p0.get('obj0', float('nan')):.4g} | {ps[-1]['cost'] if ps else float('nan'):.6g} | "
+                     f"{p0.get('inf_du0', float('nan')):.3g} | {reg} | {short} |")
+    return lines
+
+
 def profile(a, out: Path) -> None:
     """Where a windowed estimate's time goes: CPU (process) and wall seconds of each window
     solve's phases -- the NLP's assembly (``prepare_problem``: loading or compiling the stage
@@ -114,7 +188,8 @@ def profile(a, out: Path) -> None:
     saved = [(E, "prepare_problem", wrap(E, "prepare_problem", "assembly",
                                          lambda r: {"compile_s": r[1].get("compile_s", 0.0),
                                                     "compiled": r[1].get("compiled", [])})),
-             (S, "run", wrap(S, "run", "ipopt", lambda r: {"iterations": r[3].iterations, "status": r[3].status})),
+             (S, "run", _wrap_run(S, log)),
+             (W, "run_smoother", _wrap_window(W, log)),
              (W, "marginalize_span", wrap(W, "marginalize_span", "seam prior")),
              (W, "_stitch", wrap(W, "_stitch", "stitch")),
              (IG, "initial_guess", wrap(IG, "initial_guess", "initial guess"))]
@@ -125,7 +200,11 @@ def profile(a, out: Path) -> None:
         est = api.estimate(s, cfg, progress=True)
         total = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
                  "iterations": est.stats.iterations, "status": est.stats.status,
-                 "window_iterations": est.stats.extra.get("window_iterations")}
+                 "window_iterations": est.stats.extra.get("window_iterations"),
+                 "resolves": est.stats.extra.get("resolves"), "last_sweep_move_m": est.stats.extra.get("last_sweep_move_m"),
+                 "seam_jump_v_m": est.stats.extra.get("seam_jump_v_m")}
+        if a.keep_result:
+            api.save_result(est, a.keep_result, overwrite=True)
     finally:
         for mod, name, f in saved:
             setattr(mod, name, f)
@@ -142,6 +221,8 @@ def profile(a, out: Path) -> None:
              "| phase | calls | CPU s | share of CPU | wall s |", "|---|---|---|---|---|"]
     for k, b in by.items():
         lines.append(f"| {k} | {b['calls']} | {b['cpu_s']:.1f} | {100 * b['cpu_s'] / total['cpu_s']:.0f} % | {b['wall_s']:.1f} |")
+    lines += ["", f"last sweep's largest move {total['last_sweep_move_m']} m; seam jumps v {total['seam_jump_v_m']} m", ""]
+    lines += solve_table(log, total["resolves"])
     (out / "windowed_profile.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
@@ -223,6 +304,7 @@ def main() -> None:
     ap.add_argument("--resolve-tol", default="", help="smoother_windows.resolve_tol values, e.g. 0,0.01 "
                     "(default: the configuration's)")
     ap.add_argument("--profile", metavar="SESSION", help="where a windowed estimate's time goes, on this session")
+    ap.add_argument("--keep-result", metavar="RESULT.h5", help="with --profile: write the estimate there")
     ap.add_argument("--set", action="append", help="a configuration override (with --profile), e.g. "
                     "smoother_windows.above_s=300")
     a = ap.parse_args()
