@@ -15,8 +15,8 @@ from gnssmocap.estimator.elimination import StepLinearization, null_space
 from gnssmocap.estimator.config import Calibrate, EstimatorConfig, SmootherWindows, SolverOptions
 from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.layout import Layout
-from gnssmocap.estimator.windowed import (last_sweep_move, marginalize_span, prior_step, slice_preprocessed, use_windows,
-                                         window_bounds)
+from gnssmocap.estimator.windowed import (last_sweep_move, marginalize_span, meet_neighbour, prior_step,
+                                         slice_preprocessed, use_windows, window_bounds)
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.sim import SimConfig, simulate
 from reference_elimination import covariance_at as reference_covariance_at
@@ -434,6 +434,56 @@ def test_prior_step_is_the_mean_shift_in_the_priors_information_metric():
                       np.sqrt(d @ H @ d), rtol=1e-8)
     assert prior_step((None, None, (), ()), old, (lay, x), 5) == np.inf
     assert prior_step(old, ((zb, g, H), None, (("foot_l", 3),), ()), (lay, x), 5) == np.inf
+
+
+def test_a_resumed_start_meets_its_neighbours_newer_solution():
+    """``meet_neighbour`` (``resume_start = "neighbour"``): over the overlap the neighbour's
+    states exactly; outside it the window's own, each sensor's positions shifted by the step
+    at the overlap's edge times a ramp that is 0 at the window's far end, and the velocities by
+    the ramp's rate, so the finite differences of the positions change by exactly the added
+    velocity; the biases stay the window's. Both sides (neighbour after / before)."""
+    rng = np.random.default_rng(3)
+    T = 0.1
+    lay_w, lay_n = Layout(("pelvis", "foot_l"), 10), Layout(("pelvis", "foot_l"), 8)
+    x_w, x_n = rng.normal(size=lay_w.n_x), rng.normal(size=lay_n.n_x)
+    for s_w, s_n in ((20, 26), (20, 14)):  # the neighbour after (overlap 4 instants), before (overlap 2)
+        out = lay_w.unpack(meet_neighbour(lay_w, x_w, s_w, lay_n, x_n, s_n, T))
+        sw, sn = lay_w.unpack(x_w), lay_n.unpack(x_n)
+        a, b = max(s_w, s_n), min(s_w + 10, s_n + 8)
+        ov = np.arange(a, b)
+        rest = np.setdiff1d(np.arange(s_w, s_w + 10), ov)
+        for s in lay_w.sensors:
+            for f in ("p", "v", "q", "bw"):
+                assert np.array_equal(out[s][f][ov - s_w], sn[s][f][ov - s_n])
+            assert np.array_equal(out[s]["ba"], sw[s]["ba"])
+            shift = out[s]["p"][rest - s_w] - sw[s]["p"][rest - s_w]
+            assert np.allclose(shift[0 if s_n > s_w else -1], 0.0)  # nothing moves at the window's far end
+            dv = out[s]["v"][rest - s_w] - sw[s]["v"][rest - s_w]
+            assert np.allclose(dv, dv[0])  # one velocity offset
+            assert np.allclose(np.diff(shift, axis=0), dv[1:] * T)  # ... that the position ramp integrates
+            if s_n > s_w:  # the ramp reaches the neighbour's position at the overlap's first instant
+                assert np.allclose(shift[-1] + dv[-1] * T, sn[s]["p"][a - s_n] - sw[s]["p"][a - s_w])
+            else:  # ... and from its last instant down to 0 at the window's last
+                assert np.allclose(shift[0] - dv[0] * T, sn[s]["p"][b - 1 - s_n] - sw[s]["p"][b - 1 - s_w])
+    # no overlap: the window's own solution
+    assert np.array_equal(meet_neighbour(lay_w, x_w, 0, lay_n, x_n, 30, T), x_w)
+
+
+def test_resume_start_is_checked():
+    with pytest.raises(InputError, match="smoother_windows.resume_start"):
+        SmootherWindows(resume_start="elsewhere")
+
+
+def test_resumed_starts_at_the_neighbour_reach_the_same_estimate(noise_free):
+    """Where a later sweep's solve starts (``resume_start``) changes its iterations, not its
+    optimum: the same estimate from either start, to the solver's tolerance."""
+    out = {}
+    for rs in ("previous", "neighbour"):
+        out[rs] = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact",
+                                                           smoother_windows=replace(SMALL_EVERY, resume_start=rs)))
+        assert out[rs].converged
+    d = np.linalg.norm(out["previous"].segments["pelvis"].p_L - out["neighbour"].segments["pelvis"].p_L, axis=1)
+    assert d.max() < 1e-4
 
 
 @pytest.mark.slow

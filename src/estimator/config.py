@@ -384,6 +384,12 @@ class SmootherWindows:
     #: the barrier parameter from ``warm_mu_init``); off: the primal point only
     warm_duals: bool = False
     warm_mu_init: float = 1e-6
+    #: where a later sweep's solve of a window starts: "previous" (its previous solution) or
+    #: "neighbour" (over the overlap with the window solved just before it in the sweep, that
+    #: window's newer solution -- where the seam prior it just gave was linearised -- and the
+    #: rest of its previous solution with its positions ramped linearly to meet it at the
+    #: overlap's edge: ``windowed.meet_neighbour``; docs/solver.md, "Where a resumed solve starts")
+    resume_start: str = "previous"
     #: the stance-height pairs across a seam: "carried" (each foot's last stance height before
     #: the seam a state of the seam prior, the pair a factor of the next window: the windows
     #: hold the full solve's height level) or "dropped" (the behaviour before: left out of the
@@ -393,6 +399,7 @@ class SmootherWindows:
     def __post_init__(self) -> None:
         _choice("smoother_windows.resume", self.resume, ("on", "off"))
         _choice("smoother_windows.seam_heights", self.seam_heights, ("carried", "dropped"))
+        _choice("smoother_windows.resume_start", self.resume_start, ("previous", "neighbour"))
         if not (self.warm_mu_init > 0):
             raise InputError(f"smoother_windows.warm_mu_init must be > 0, got {self.warm_mu_init}")
         if not (self.above_s >= 0):

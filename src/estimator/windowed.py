@@ -488,8 +488,15 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                               f"moved by {step:.2g} (<= smoother_windows.resolve_tol {tol:g}) since its last solve",
                               file=sys.stderr, flush=True)
                     continue
-            warm = warm_forward(w) if sols[w] is None else (
-                lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0))
+            nb_prev = w - 1 if fwd else w + 1  # the window solved just before this one in the sweep
+            if sols[w] is None:
+                warm = warm_forward(w)
+            elif wc.resume_start == "neighbour" and 0 <= nb_prev < nw and sols[nb_prev] is not None:
+                x_meet = meet_neighbour(sols[w][0], sols[w][1], bounds[w][0], sols[nb_prev][0], sols[nb_prev][1],
+                                        bounds[nb_prev][0], T)
+                warm = lambda layout, x0, lw=(sols[w][0], x_meet): _same_states(lw[0], lw[1], layout, x0)
+            else:
+                warm = lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0)
             cached = _cached_keys()
             solved_with[w] = (arrivals[w], departures[w], arrival_heights[w], departure_heights[w])
             est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None)
@@ -597,6 +604,47 @@ def _same_states(lay_p, x_p, layout, x0) -> np.ndarray:
         if name in st0.get("extras", {}) and np.shape(st0["extras"][name]) == np.shape(v):
             st0["extras"][name] = v
     return layout.pack(st0)
+
+
+def meet_neighbour(lay_w, x_w, s_w: int, lay_n, x_n, s_n: int, T_s: float) -> np.ndarray:
+    """A later sweep's start for a window (``smoother_windows.resume_start = "neighbour"``):
+    its previous solution ``x_w`` (layout ``lay_w``, first instant ``s_w`` in the recording)
+    with the instants it shares with the neighbour window (``x_n``, ``lay_n``, from ``s_n``)
+    taken from the neighbour's newer solution, where the seam prior the neighbour just gave was
+    linearised, and the instants outside the overlap moved to meet it: each sensor's positions
+    shifted by its step at the overlap's edge, D = p_n - p_w there, times a ramp from 0 at the
+    window's far end to 1 at that edge (and D / the ramp's duration added to the velocities,
+    so that the dynamics see a constant velocity offset instead of a step). Orientations,
+    gyroscope biases and per-instant extras over the overlap from the neighbour too; the
+    accelerometer biases and constant extras stay the window's (the priors carry them)."""
+    n_w, n_n = lay_w.n_inst, lay_n.n_inst
+    a, b = max(s_w, s_n), min(s_w + n_w, s_n + n_n)  # the overlap, recording instants
+    if b - a < 1 or b - a >= n_w:
+        return x_w.copy()
+    st, sn_ = lay_w.unpack(x_w), lay_n.unpack(x_n)
+    after = s_n > s_w  # the neighbour follows this window (a backward sweep)
+    ow, on = np.s_[a - s_w : b - s_w], np.s_[a - s_n : b - s_n]
+    edge_w, edge_n = (a - s_w, 0) if after else (b - s_w - 1, b - s_n - 1)  # the overlap's inner edge
+    if after:
+        k = np.arange(a - s_w)
+        ramp, dramp = k / max(a - s_w, 1), 1.0 / (max(a - s_w, 1) * T_s)
+        rest = np.s_[: a - s_w]
+    else:
+        m = n_w - (b - s_w)  # instants after the overlap
+        k = np.arange(m)
+        ramp, dramp = 1.0 - (k + 1) / m, -1.0 / (m * T_s)
+        rest = np.s_[b - s_w :]
+    for sn in lay_w.sensors:
+        D = sn_[sn]["p"][edge_n] - st[sn]["p"][edge_w]
+        st[sn]["p"][rest] += ramp[:, None] * D
+        st[sn]["v"][rest] += dramp * D
+        for f in ("p", "v", "q", "bw"):
+            st[sn][f][ow] = sn_[sn][f][on]
+    inst_n = {name for name, _ in lay_n.instant_extras}
+    for name, _ in lay_w.instant_extras:
+        if name in inst_n:
+            st["extras"][name][ow] = sn_["extras"][name][on]
+    return lay_w.pack(st)
 
 
 def _with_seam_heights(warm, arrival, departure, seam):
