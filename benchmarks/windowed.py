@@ -124,13 +124,47 @@ def _wrap_window(W, log):
     f = W.run_smoother
 
     def g(*args, **kw):
-        log.append({"what": "window solve", "wall_s": 0.0, "cpu_s": 0.0, "resume": kw.get("resume") is not None,
-                    "duals": (kw.get("resume") or {}).get("lam") is not None,
-                    "arrival": kw.get("arrival") is not None, "departure": kw.get("departure") is not None})
-        return f(*args, **kw)
+        d = {"what": "window solve", "wall_s": 0.0, "cpu_s": 0.0, "resume": kw.get("resume") is not None,
+             "duals": (kw.get("resume") or {}).get("lam") is not None,
+             "arrival": kw.get("arrival") is not None, "departure": kw.get("departure") is not None}
+        log.append(d)
+        est = f(*args, **kw)
+        if "pelvis" in est.segments:  # the window's pelvis track, to stitch each sweep's estimate afterwards
+            d["t0_s"] = float(args[1].t_s[0])
+            d["pelvis"] = est.segments["pelvis"].p_L.copy()
+        return est
 
     W.run_smoother = g
     return f
+
+
+def sweep_differences(log, windows, t_s, sweeps) -> list[str]:
+    """Each sweep's stitched pelvis track (every window's latest solve by the end of that sweep,
+    window w giving [s_w, s_{w+1})) against the last sweep's: what stopping after that sweep
+    would change (horizontal and vertical RMS / max, m)."""
+    solves = [d for d in log if d["what"] == "window solve" and "pelvis" in d]
+    starts = [int(a) for a, _ in windows]
+    nw = len(starts)
+    ends = [nw + k * (nw - 1) for k in range(sweeps)]  # solves done by the end of each sweep (none skipped)
+    k0 = {round(float(t_s[a]), 6): w for w, a in enumerate(starts)}
+    latest, tracks = [None] * nw, []
+    i = 0
+    for d in solves:
+        latest[k0[round(d["t0_s"], 6)]] = d["pelvis"]
+        i += 1
+        if i in ends:
+            tr = np.zeros((len(t_s), 3))
+            for w in range(nw):
+                b = starts[w + 1] if w + 1 < nw else len(t_s)
+                tr[starts[w]:b] = latest[w][: b - starts[w]]
+            tracks.append(tr)
+    lines = ["| after sweep | horizontal diff from the last sweep's RMS / max m | vertical RMS / max m |", "|---|---|---|"]
+    for k, tr in enumerate(tracks):
+        dd = tr - tracks[-1]
+        dh, dv = np.linalg.norm(dd[:, :2], axis=1), np.abs(dd[:, 2])
+        lines.append(f"| {k + 1} | {np.sqrt(np.mean(dh ** 2)):.4f} / {dh.max():.4f} | {np.sqrt(np.mean(dv ** 2)):.4f} / "
+                     f"{dv.max():.4f} |")
+    return lines
 
 
 def solve_table(log, resolves) -> list[str]:
@@ -202,7 +236,8 @@ def profile(a, out: Path) -> None:
                  "iterations": est.stats.iterations, "status": est.stats.status,
                  "window_iterations": est.stats.extra.get("window_iterations"),
                  "resolves": est.stats.extra.get("resolves"), "last_sweep_move_m": est.stats.extra.get("last_sweep_move_m"),
-                 "seam_jump_v_m": est.stats.extra.get("seam_jump_v_m")}
+                 "seam_jump_v_m": est.stats.extra.get("seam_jump_v_m"), "windows": est.stats.extra.get("windows"),
+                 "sweeps": est.stats.extra.get("sweeps"), "skipped": est.stats.extra.get("skipped_solves")}
         if a.keep_result:
             api.save_result(est, a.keep_result, overwrite=True)
     finally:
@@ -214,7 +249,8 @@ def profile(a, out: Path) -> None:
         b["calls"] += 1
         b["cpu_s"] += d["cpu_s"]
         b["wall_s"] += d["wall_s"]
-    (out / "windowed_profile.json").write_text(json.dumps({"session": a.profile, "overrides": a.set or [], "log": log,
+    (out / "windowed_profile.json").write_text(json.dumps({"session": a.profile, "overrides": a.set or [],
+                                                           "log": [{k: v for k, v in d.items() if k != "pelvis"} for d in log],
                                                            "by_phase": by, "total": total}, indent=1, default=str))
     lines = [f"{a.profile} {' '.join(a.set or [])}: {total['cpu_s']:.0f} s CPU, {total['wall_s']:.0f} s wall, "
              f"{total['iterations']} iterations ({total['status']})", "",
@@ -223,6 +259,8 @@ def profile(a, out: Path) -> None:
         lines.append(f"| {k} | {b['calls']} | {b['cpu_s']:.1f} | {100 * b['cpu_s'] / total['cpu_s']:.0f} % | {b['wall_s']:.1f} |")
     lines += ["", f"last sweep's largest move {total['last_sweep_move_m']} m; seam jumps v {total['seam_jump_v_m']} m", ""]
     lines += solve_table(log, total["resolves"])
+    if total["window_iterations"] and not total["skipped"]:
+        lines += [""] + sweep_differences(log, total["windows"], est.t_s, total["sweeps"])
     (out / "windowed_profile.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
