@@ -469,6 +469,32 @@ def test_a_resumed_start_meets_its_neighbours_newer_solution():
     assert np.array_equal(meet_neighbour(lay_w, x_w, 0, lay_n, x_n, 30, T), x_w)
 
 
+def test_a_resumed_window_whose_priors_hardly_moved_converges_at_once(noise_free, monkeypatch):
+    """A later sweep's solve of a window whose seam priors moved by < 1e-3 standard deviations
+    (``prior_step``) resumes at its optimum: at most 2 IPOPT iterations (a solve started afresh,
+    or with the passes taken again, needs more), and it moves the window by < 0.1 mm."""
+    from gnssmocap.estimator import windowed as W
+
+    its = []
+    real = W.run_smoother
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        its.append((k["resume"] is not None, est.stats.iterations))
+        return est
+
+    monkeypatch.setattr(W, "run_smoother", spy)
+    est = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL_EVERY))
+    later = [n for resumed, n in its if resumed]
+    steps = est.stats.extra["resolves"]
+    assert len(later) == len(steps)
+    settled = [(n, r) for n, r in zip(later, steps) if r[2] < 1e-3]
+    assert settled  # the third sweep's windows
+    for n, (_sweep, _w, _step, move) in settled:
+        assert n <= 2 and move < 1e-4, (n, move)
+    assert max(n for resumed, n in its if not resumed) > 2  # the first sweep's solves are not that quick
+
+
 def test_resume_start_is_checked():
     with pytest.raises(InputError, match="smoother_windows.resume_start"):
         SmootherWindows(resume_start="elsewhere")
