@@ -97,11 +97,15 @@ def _wrap_run(S, log):
     f = S.run
 
     def g(solver, nlp, x0, p, *args, **kw):
+        try:  # the start's cost by term (one evaluation of the cost stages)
+            start_terms = {k: float(v) for k, v in nlp.cost_by_term(np.asarray(x0, float).ravel(), p).items()}
+        except Exception:
+            start_terms = {}
         t0, c0 = time.perf_counter(), time.process_time()
         r = f(solver, nlp, x0, p, *args, **kw)
         d = {"what": "ipopt", "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
              "iterations": r[3].iterations, "status": r[3].status, "duals_given": kw.get("lam_g0") is not None,
-             "cost": r[3].cost}
+             "cost": r[3].cost, "start_terms": start_terms, "end_terms": dict(r[3].cost_by_term)}
         try:
             it = solver.stats().get("iterations", {})
         except Exception:  # the Gauss-Newton backend
@@ -167,6 +171,12 @@ def sweep_differences(log, windows, t_s, sweeps) -> list[str]:
     return lines
 
 
+def _largest_terms(d, n: int = 3) -> str:
+    st, en = d.get("start_terms") or {}, d.get("end_terms") or {}
+    top = sorted(st, key=lambda k: -st[k])[:n]
+    return ", ".join(f"{k} {st[k]:.3g} ({en.get(k, float('nan')):.3g})" for k in top)
+
+
 def solve_table(log, resolves) -> list[str]:
     """Per window solve: resumed or not, its passes' iterations, the start's cost against the
     end's, the start's dual infeasibility, inertia corrections; with the windowed smoother's
@@ -180,7 +190,8 @@ def solve_table(log, resolves) -> list[str]:
             cur["passes"].append(d)
     later = iter(r for r in (resolves or []) if r[3] is not None)
     lines = ["| solve | resumed (duals) | prior step | move m | passes' iterations | start cost | end cost | "
-             "start inf_du | inertia corrections | primal steps < 1 |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "start inf_du | inertia corrections | primal steps < 1 | start's largest terms (end) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for i, sv in enumerate(solves):
         h = sv["head"]
         r = next(later) if h["resume"] else None
@@ -192,7 +203,7 @@ def solve_table(log, resolves) -> list[str]:
         lines.append(f"| {i + 1} | {'yes' if h['resume'] else 'no'} ({'yes' if h['duals'] else 'no'}) | "
                      f"{'-' if r is None else f'{r[2]:.3g}'} | {'-' if r is None else f'{r[3]:.3f}'} | {its} | "
                      f"{p0.get('obj0', float('nan')):.4g} | {ps[-1]['cost'] if ps else float('nan'):.6g} | "
-                     f"{p0.get('inf_du0', float('nan')):.3g} | {reg} | {short} |")
+                     f"{p0.get('inf_du0', float('nan')):.3g} | {reg} | {short} | {_largest_terms(p0)} |")
     return lines
 
 
