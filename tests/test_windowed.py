@@ -498,6 +498,36 @@ def test_a_resumed_window_whose_priors_hardly_moved_converges_at_once(noise_free
 def test_resume_start_is_checked():
     with pytest.raises(InputError, match="smoother_windows.resume_start"):
         SmootherWindows(resume_start="elsewhere")
+    with pytest.raises(InputError, match="smoother_windows.middle_tol"):
+        SmootherWindows(middle_tol=-1e-3)
+
+
+def test_middle_sweeps_solved_loosely_reach_the_same_estimate(noise_free, monkeypatch):
+    """``middle_tol``: the middle sweep's resumed solves run at the loose tolerance (and only
+    they: the first and the last sweep's at ``tol``), take fewer iterations, and the last
+    sweep brings the estimate to the one solving every sweep at ``tol``."""
+    from gnssmocap.estimator import windowed as W
+
+    tols = []
+    real = W.run_smoother
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        tols.append((k["resume"] is not None, a[2].solver_options.tol, est.stats.iterations))
+        return est
+
+    monkeypatch.setattr(W, "run_smoother", spy)
+    ref = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL_EVERY))
+    n_ref = [n for _r, _t, n in tols]
+    tols.clear()
+    loose = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact",
+                                                     smoother_windows=replace(SMALL_EVERY, middle_tol=1e-3)))
+    nw = len(ref.stats.extra["windows"])
+    assert [t for _r, t, _n in tols] == [1e-6] * nw + [1e-3] * (nw - 1) + [1e-6] * (nw - 1)
+    assert sum(n for _r, _t, n in tols[nw:2 * nw - 1]) < sum(n_ref[nw:2 * nw - 1])
+    assert loose.converged
+    d = np.linalg.norm(ref.segments["pelvis"].p_L - loose.segments["pelvis"].p_L, axis=1)
+    assert d.max() < 1e-4
 
 
 def test_resumed_starts_at_the_neighbour_reach_the_same_estimate(noise_free):

@@ -390,6 +390,13 @@ class SmootherWindows:
     #: rest of its previous solution with its positions ramped linearly to meet it at the
     #: overlap's edge: ``windowed.meet_neighbour``; docs/solver.md, "Where a resumed solve starts")
     resume_start: str = "previous"
+    #: a resumed solve of a sweep before the last one stops at this scaled IPOPT tolerance
+    #: (constraints to 1e-6; the last sweep's solves at ``solver_options.tol``): after its
+    #: first step such a solve is at its optimum's cost to ~1e-4 and spends the rest of its
+    #: iterations on a dual infeasibility of 1e-2..1e-3, while the next sweep moves the window
+    #: again anyway. 0: off, every solve at ``tol`` (docs/solver.md, "What a resumed solve's
+    #: iterations do")
+    middle_tol: float = 0.0
     #: the stance-height pairs across a seam: "carried" (each foot's last stance height before
     #: the seam a state of the seam prior, the pair a factor of the next window: the windows
     #: hold the full solve's height level) or "dropped" (the behaviour before: left out of the
@@ -400,6 +407,8 @@ class SmootherWindows:
         _choice("smoother_windows.resume", self.resume, ("on", "off"))
         _choice("smoother_windows.seam_heights", self.seam_heights, ("carried", "dropped"))
         _choice("smoother_windows.resume_start", self.resume_start, ("previous", "neighbour"))
+        if not (self.middle_tol >= 0):
+            raise InputError(f"smoother_windows.middle_tol must be >= 0 (0: off), got {self.middle_tol}")
         if not (self.warm_mu_init > 0):
             raise InputError(f"smoother_windows.warm_mu_init must be > 0, got {self.warm_mu_init}")
         if not (self.above_s >= 0):

@@ -378,7 +378,16 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     arrival_heights: list = [()] * nw  # each window's pairs across its first instant
     departure_heights: list = [()] * nw  # ... and across its last
 
-    def solve(w, arrival, departure, warm, label, step=None):
+    so = cfg.solver_options
+    # a middle sweep's resumed solves to ``middle_tol`` only (``smoother_windows.middle_tol``):
+    # the sweep after them solves their windows again
+    cfg_middle = None
+    if wc.middle_tol > so.tol and so.backend == "ipopt":
+        cfg_middle = dataclasses.replace(cfg, solver_options=dataclasses.replace(
+            so, tol=wc.middle_tol, acceptable_tol=max(so.acceptable_tol, wc.middle_tol),
+            constr_viol_tol=max(so.constr_viol_tol, 1e-6), ipopt={"dual_inf_tol": 1e20, **so.ipopt}))
+
+    def solve(w, arrival, departure, warm, label, step=None, middle=False):
         s, e = bounds[w]
         t0 = time.perf_counter()
         q0 = None
@@ -394,7 +403,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 "departure": departure_heights[w] if departure is not None else ()}
         keep: dict = {}
         try:
-            est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
+            cfg_w = cfg_middle if middle and cfg_middle is not None and resume_from(w) is not None else cfg
+            est_w = run_smoother(session, pre_w, cfg_w, dims, set_name, sensor_segments, chain, progress=False,
                                  t_start=t0, codegen=codegen, arrival=arrival, departure=departure,
                                  warm_start=_with_seam_heights(warm, arrival, departure, seam), keep=keep,
                                  resume=resume_from(w), seam_heights=seam)
@@ -499,7 +509,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 warm = lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0)
             cached = _cached_keys()
             solved_with[w] = (arrivals[w], departures[w], arrival_heights[w], departure_heights[w])
-            est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None)
+            est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None,
+                                middle=0 < sweep < sweeps - 1)
             n_solved += 1
             n_solves_w[w] += 1
             moved = _position_change(sols[w], (keep["problem"].layout, keep["x"])) if sols[w] is not None else np.inf
