@@ -660,14 +660,23 @@ def meet_neighbour(lay_w, x_w, s_w: int, lay_n, x_n, s_n: int, T_s: float) -> np
 
 def _with_seam_heights(warm, arrival, departure, seam):
     """``warm`` followed by the carried seam heights set to their priors' points (the
-    neighbour window's stance heights: the tail of ``z_bar``)."""
+    neighbour window's stance heights: the tail of ``z_bar``), each shifted by its foot
+    sensor's height step at the prior's instant between the start and ``z_bar``: the prior ties
+    a carried height to that instant's foot height through the stance-to-seam dead reckoning
+    (millimetres), so a start whose level differs from the neighbour's there by d (a later
+    sweep's window, metres in the first backward sweep) needs its heights d off ``z_bar``'s too,
+    or its prior's cost starts at ~(d / mm)^2 (1.05e6 against 575 at the same solution on a
+    240 s walk: docs/solver.md, "What a resumed solve's iterations do"). Where the start meets
+    the neighbour there (the first sweep's overlap copy) the shift is 0."""
     def start(layout, x0):
         x = warm(layout, x0) if warm is not None else x0
-        for name, prior, hs in (("arrival_height", arrival, seam["arrival"]),
-                                ("departure_height", departure, seam["departure"])):
+        for name, prior, hs, k in (("arrival_height", arrival, seam["arrival"], 0),
+                                   ("departure_height", departure, seam["departure"], layout.n_inst - 1)):
             if hs and layout.has_extra(name):
                 x = np.array(x, float)
-                x[layout.idx_extra(name)] = prior[0][-len(hs):]
+                zb = prior[0]
+                dz = [x[layout.idx(foot, "p", k)[2]] - zb[layout.idx(foot, "p", 0)[2]] for foot, _ in hs]
+                x[layout.idx_extra(name)] = zb[-len(hs):] + np.asarray(dz)
         return x
     return start
 
