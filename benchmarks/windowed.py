@@ -3,7 +3,7 @@
     python benchmarks/windowed.py [--duration 30] [--seed 5] [--length 12] [--overlap 5] [--sweeps 1,2,3]
         [--scenario walking] [--seam-heights carried,dropped] [--resolve-tol 0,0.01]
     python benchmarks/windowed.py --memory [--horizons 40,80,160]
-    python benchmarks/windowed.py --profile SESSION.h5 [--set smoother_windows.above_s=300 ...]
+    python benchmarks/windowed.py --profile SESSION.h5 [--set smoother_windows.above_s=300 ...] [--keep-result R.h5]
 
 Compare (``windowed.json`` / ``windowed.md``): one simulated walking session estimated in-process
 with ``smoother_windows.above_s = 0`` (the full solve) and with windows of ``--length`` /
@@ -20,7 +20,11 @@ preprocessed, problem assembled, solved, result written.
 
 ``--profile`` (``windowed_profile.json`` / ``.md``): one estimate of a session in-process, the
 CPU and wall seconds of each window solve's phases (assembly, initial guess, IPOPT passes with
-their iterations, seam priors, stitching). Nothing here is asserted.
+their iterations, seam priors, stitching); per window solve (resumed or not) its passes'
+iterations, IPOPT's iteration history (start and end cost, dual infeasibility, inertia
+corrections, short steps), the start's cost by term against the end's, the later sweeps' prior
+steps and moves, and each sweep's stitched pelvis track against the last sweep's; ``--keep-result``
+writes the estimate. Nothing here is asserted.
 """
 
 from __future__ import annotations

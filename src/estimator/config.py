@@ -381,21 +381,22 @@ class SmootherWindows:
     #: starts the passes again from that solution ("off", the behaviour before)
     resume: str = "on"
     #: ... and IPOPT warm started from that solve's multipliers too (``warm_start_init_point``,
-    #: the barrier parameter from ``warm_mu_init``); off: the primal point only
+    #: the barrier parameter from ``warm_mu_init``); off: the primal point only. The default
+    #: sensor set's problem has equality constraints only (no barrier): the same iterations in
+    #: every solve of a 600 s walk either way (docs/solver.md, "The later sweeps' solves")
     warm_duals: bool = False
     warm_mu_init: float = 1e-6
     #: where a later sweep's solve of a window starts: "previous" (its previous solution) or
     #: "neighbour" (over the overlap with the window solved just before it in the sweep, that
     #: window's newer solution -- where the seam prior it just gave was linearised -- and the
     #: rest of its previous solution with its positions ramped linearly to meet it at the
-    #: overlap's edge: ``windowed.meet_neighbour``; docs/solver.md, "Where a resumed solve starts")
+    #: overlap's edge: ``windowed.meet_neighbour``; measured slower: docs/solver.md, "The later sweeps' solves")
     resume_start: str = "previous"
     #: a resumed solve of a sweep before the last one stops at this scaled IPOPT tolerance
     #: (constraints to 1e-6; the last sweep's solves at ``solver_options.tol``): after its
     #: first step such a solve is at its optimum's cost to ~1e-4 and spends the rest of its
     #: iterations on a dual infeasibility of 1e-2..1e-3, while the next sweep moves the window
-    #: again anyway. 0: off, every solve at ``tol`` (docs/solver.md, "What a resumed solve's
-    #: iterations do")
+    #: again anyway. 0: off, every solve at ``tol`` (measured: docs/solver.md, "The later sweeps' solves")
     middle_tol: float = 0.0
     #: the stance-height pairs across a seam: "carried" (each foot's last stance height before
     #: the seam a state of the seam prior, the pair a factor of the next window: the windows

@@ -666,7 +666,7 @@ def _with_seam_heights(warm, arrival, departure, seam):
     (millimetres), so a start whose level differs from the neighbour's there by d (a later
     sweep's window, metres in the first backward sweep) needs its heights d off ``z_bar``'s too,
     or its prior's cost starts at ~(d / mm)^2 (1.05e6 against 575 at the same solution on a
-    240 s walk: docs/solver.md, "What a resumed solve's iterations do"). Where the start meets
+    240 s walk: docs/solver.md, "The later sweeps' solves"). Where the start meets
     the neighbour there (the first sweep's overlap copy) the shift is 0."""
     def start(layout, x0):
         x = warm(layout, x0) if warm is not None else x0
