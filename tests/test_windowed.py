@@ -495,6 +495,31 @@ def test_a_resumed_window_whose_priors_hardly_moved_converges_at_once(noise_free
     assert max(n for resumed, n in its if not resumed) > 2  # the first sweep's solves are not that quick
 
 
+def test_carried_heights_start_at_the_prior_shifted_by_the_foots_step():
+    """``seam_height_start``: a carried seam height starts at its prior's point ("prior"), or
+    that shifted by its foot sensor's height step between the start and the prior's point at the
+    seam instant ("shifted"; the first instant for an arrival, the last for a departure)."""
+    from gnssmocap.estimator.windowed import _with_seam_heights
+
+    rng = np.random.default_rng(5)
+    for name, side, k in (("arrival_height", "arrival", 0), ("departure_height", "departure", 5)):
+        lay = Layout(("pelvis", "foot_l"), 6, constant_extras=((name, 1),))
+        x0 = rng.normal(size=lay.n_x)
+        zb = np.concatenate([x0[lay.step_idx(k)], x0[np.r_[lay.idx("pelvis", "ba"), lay.idx("foot_l", "ba")]], [0.3]])
+        x = x0.copy()
+        x[lay.idx("foot_l", "p", k)[2]] += 0.7  # the start's foot 0.7 m above the prior's point there
+        seam = {"arrival": (), "departure": (), side: (("foot_l", 2),)}
+        pri = (zb, np.zeros(len(zb)), np.eye(len(zb)))
+        arr, dep = (pri, None) if side == "arrival" else (None, pri)
+        for shifted, want in ((False, 0.3), (True, 1.0)):
+            out = _with_seam_heights(lambda layout, x_, x=x: x.copy(), arr, dep, seam, shifted=shifted)(lay, x0)
+            assert np.isclose(out[lay.idx_extra(name)][0], want)
+            rest = np.setdiff1d(np.arange(lay.n_x), lay.idx_extra(name))
+            assert np.array_equal(out[rest], x[rest])
+    with pytest.raises(InputError, match="smoother_windows.seam_height_start"):
+        SmootherWindows(seam_height_start="somewhere")
+
+
 def test_resume_start_is_checked():
     with pytest.raises(InputError, match="smoother_windows.resume_start"):
         SmootherWindows(resume_start="elsewhere")

@@ -398,6 +398,12 @@ class SmootherWindows:
     #: iterations on a dual infeasibility of 1e-2..1e-3, while the next sweep moves the window
     #: again anyway. 0: off, every solve at ``tol`` (measured: docs/solver.md, "The later sweeps' solves")
     middle_tol: float = 0.0
+    #: where a window's carried seam heights (``seam_heights = "carried"``) start: "prior" (the
+    #: prior's point, the neighbour's stance heights) or "shifted" (those shifted by the foot's
+    #: height step between the window's start and the prior's point at the seam instant, so that
+    #: a later sweep's start costs what its previous solution did instead of ~(step / mm)^2;
+    #: the same optimum, measured not fewer iterations: docs/solver.md, "The later sweeps' solves")
+    seam_height_start: str = "prior"
     #: the stance-height pairs across a seam: "carried" (each foot's last stance height before
     #: the seam a state of the seam prior, the pair a factor of the next window: the windows
     #: hold the full solve's height level) or "dropped" (the behaviour before: left out of the
@@ -408,6 +414,7 @@ class SmootherWindows:
         _choice("smoother_windows.resume", self.resume, ("on", "off"))
         _choice("smoother_windows.seam_heights", self.seam_heights, ("carried", "dropped"))
         _choice("smoother_windows.resume_start", self.resume_start, ("previous", "neighbour"))
+        _choice("smoother_windows.seam_height_start", self.seam_height_start, ("prior", "shifted"))
         if not (self.middle_tol >= 0):
             raise InputError(f"smoother_windows.middle_tol must be >= 0 (0: off), got {self.middle_tol}")
         if not (self.warm_mu_init > 0):

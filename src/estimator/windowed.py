@@ -406,7 +406,8 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
             cfg_w = cfg_middle if middle and cfg_middle is not None and resume_from(w) is not None else cfg
             est_w = run_smoother(session, pre_w, cfg_w, dims, set_name, sensor_segments, chain, progress=False,
                                  t_start=t0, codegen=codegen, arrival=arrival, departure=departure,
-                                 warm_start=_with_seam_heights(warm, arrival, departure, seam), keep=keep,
+                                 warm_start=_with_seam_heights(warm, arrival, departure, seam,
+                                                                shifted=wc.seam_height_start == "shifted"), keep=keep,
                                  resume=resume_from(w), seam_heights=seam)
         except interrupt.Interrupted as stop:
             pieces = _pieces(bounds, sols, K1, upto=w)
@@ -658,16 +659,18 @@ def meet_neighbour(lay_w, x_w, s_w: int, lay_n, x_n, s_n: int, T_s: float) -> np
     return lay_w.pack(st)
 
 
-def _with_seam_heights(warm, arrival, departure, seam):
+def _with_seam_heights(warm, arrival, departure, seam, shifted: bool = False):
     """``warm`` followed by the carried seam heights set to their priors' points (the
-    neighbour window's stance heights: the tail of ``z_bar``), each shifted by its foot
+    neighbour window's stance heights: the tail of ``z_bar``), with ``shifted``
+    (``smoother_windows.seam_height_start = "shifted"``) each shifted by its foot
     sensor's height step at the prior's instant between the start and ``z_bar``: the prior ties
     a carried height to that instant's foot height through the stance-to-seam dead reckoning
     (millimetres), so a start whose level differs from the neighbour's there by d (a later
     sweep's window, metres in the first backward sweep) needs its heights d off ``z_bar``'s too,
     or its prior's cost starts at ~(d / mm)^2 (1.05e6 against 575 at the same solution on a
     240 s walk: docs/solver.md, "The later sweeps' solves"). Where the start meets
-    the neighbour there (the first sweep's overlap copy) the shift is 0."""
+    the neighbour there (the first sweep's overlap copy) the shift is 0. Measured: the start's
+    cost right, the iterations not fewer (the same docs section), so not the default."""
     def start(layout, x0):
         x = warm(layout, x0) if warm is not None else x0
         for name, prior, hs, k in (("arrival_height", arrival, seam["arrival"], 0),
@@ -675,7 +678,8 @@ def _with_seam_heights(warm, arrival, departure, seam):
             if hs and layout.has_extra(name):
                 x = np.array(x, float)
                 zb = prior[0]
-                dz = [x[layout.idx(foot, "p", k)[2]] - zb[layout.idx(foot, "p", 0)[2]] for foot, _ in hs]
+                dz = [x[layout.idx(foot, "p", k)[2]] - zb[layout.idx(foot, "p", 0)[2]] if shifted else 0.0
+                      for foot, _ in hs]
                 x[layout.idx_extra(name)] = zb[-len(hs):] + np.asarray(dz)
         return x
     return start
