@@ -15,8 +15,8 @@ from gnssmocap.estimator.elimination import StepLinearization, null_space
 from gnssmocap.estimator.config import EstimatorConfig, SmootherWindows, SolverOptions
 from gnssmocap.estimator.preprocess import preprocess
 from gnssmocap.estimator.layout import Layout
-from gnssmocap.estimator.windowed import (last_sweep_move, marginalize_span, prior_step, slice_preprocessed, use_windows,
-                                         window_bounds)
+from gnssmocap.estimator.windowed import (last_sweep_move, marginalize_span, meet_neighbour, prior_step,
+                                         slice_preprocessed, use_windows, window_bounds)
 from gnssmocap.models.body import BodyDimensions
 from gnssmocap.sim import SimConfig, simulate
 from reference_elimination import covariance_at as reference_covariance_at
@@ -428,6 +428,137 @@ def test_prior_step_is_the_mean_shift_in_the_priors_information_metric():
                       np.sqrt(d @ H @ d), rtol=1e-8)
     assert prior_step((None, None, (), ()), old, (lay, x), 5) == np.inf
     assert prior_step(old, ((zb, g, H), None, (("foot_l", 3),), ()), (lay, x), 5) == np.inf
+
+
+def test_a_resumed_start_meets_its_neighbours_newer_solution():
+    """``meet_neighbour`` (``resume_start = "neighbour"``): over the overlap the neighbour's
+    states exactly; outside it the window's own, each sensor's positions shifted by the step
+    at the overlap's edge times a ramp that is 0 at the window's far end, and the velocities by
+    the ramp's rate, so the finite differences of the positions change by exactly the added
+    velocity; the biases stay the window's. Both sides (neighbour after / before)."""
+    rng = np.random.default_rng(3)
+    T = 0.1
+    lay_w, lay_n = Layout(("pelvis", "foot_l"), 10), Layout(("pelvis", "foot_l"), 8)
+    x_w, x_n = rng.normal(size=lay_w.n_x), rng.normal(size=lay_n.n_x)
+    for s_w, s_n in ((20, 26), (20, 14)):  # the neighbour after (overlap 4 instants), before (overlap 2)
+        out = lay_w.unpack(meet_neighbour(lay_w, x_w, s_w, lay_n, x_n, s_n, T))
+        sw, sn = lay_w.unpack(x_w), lay_n.unpack(x_n)
+        a, b = max(s_w, s_n), min(s_w + 10, s_n + 8)
+        ov = np.arange(a, b)
+        rest = np.setdiff1d(np.arange(s_w, s_w + 10), ov)
+        for s in lay_w.sensors:
+            for f in ("p", "v", "q", "bw"):
+                assert np.array_equal(out[s][f][ov - s_w], sn[s][f][ov - s_n])
+            assert np.array_equal(out[s]["ba"], sw[s]["ba"])
+            shift = out[s]["p"][rest - s_w] - sw[s]["p"][rest - s_w]
+            assert np.allclose(shift[0 if s_n > s_w else -1], 0.0)  # nothing moves at the window's far end
+            dv = out[s]["v"][rest - s_w] - sw[s]["v"][rest - s_w]
+            assert np.allclose(dv, dv[0])  # one velocity offset
+            assert np.allclose(np.diff(shift, axis=0), dv[1:] * T)  # ... that the position ramp integrates
+            if s_n > s_w:  # the ramp reaches the neighbour's position at the overlap's first instant
+                assert np.allclose(shift[-1] + dv[-1] * T, sn[s]["p"][a - s_n] - sw[s]["p"][a - s_w])
+            else:  # ... and from its last instant down to 0 at the window's last
+                assert np.allclose(shift[0] - dv[0] * T, sn[s]["p"][b - 1 - s_n] - sw[s]["p"][b - 1 - s_w])
+    # no overlap: the window's own solution
+    assert np.array_equal(meet_neighbour(lay_w, x_w, 0, lay_n, x_n, 30, T), x_w)
+
+
+def test_a_resumed_window_whose_priors_hardly_moved_converges_at_once(noise_free, monkeypatch):
+    """A later sweep's solve of a window whose seam priors moved by < 1e-3 standard deviations
+    (``prior_step``) resumes at its optimum: at most 2 IPOPT iterations (a solve started afresh,
+    or with the passes taken again, needs more), and it moves the window by < 0.1 mm."""
+    from gnssmocap.estimator import windowed as W
+
+    its = []
+    real = W.run_smoother
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        its.append((k["resume"] is not None, est.stats.iterations))
+        return est
+
+    monkeypatch.setattr(W, "run_smoother", spy)
+    est = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL_EVERY))
+    later = [n for resumed, n in its if resumed]
+    steps = est.stats.extra["resolves"]
+    assert len(later) == len(steps)
+    settled = [(n, r) for n, r in zip(later, steps) if r[2] < 1e-3]
+    assert settled  # the third sweep's windows
+    for n, (_sweep, _w, _step, move) in settled:
+        assert n <= 2 and move < 1e-4, (n, move)
+    assert max(n for resumed, n in its if not resumed) > 2  # the first sweep's solves are not that quick
+
+
+def test_carried_heights_start_at_the_prior_shifted_by_the_foots_step():
+    """``seam_height_start``: a carried seam height starts at its prior's point ("prior"), or
+    that shifted by its foot sensor's height step between the start and the prior's point at the
+    seam instant ("shifted"; the first instant for an arrival, the last for a departure)."""
+    from gnssmocap.estimator.windowed import _with_seam_heights
+
+    rng = np.random.default_rng(5)
+    for name, side, k in (("arrival_height", "arrival", 0), ("departure_height", "departure", 5)):
+        lay = Layout(("pelvis", "foot_l"), 6, constant_extras=((name, 1),))
+        x0 = rng.normal(size=lay.n_x)
+        zb = np.concatenate([x0[lay.step_idx(k)], x0[np.r_[lay.idx("pelvis", "ba"), lay.idx("foot_l", "ba")]], [0.3]])
+        x = x0.copy()
+        x[lay.idx("foot_l", "p", k)[2]] += 0.7  # the start's foot 0.7 m above the prior's point there
+        seam = {"arrival": (), "departure": (), side: (("foot_l", 2),)}
+        pri = (zb, np.zeros(len(zb)), np.eye(len(zb)))
+        arr, dep = (pri, None) if side == "arrival" else (None, pri)
+        for shifted, want in ((False, 0.3), (True, 1.0)):
+            out = _with_seam_heights(lambda layout, x_, x=x: x.copy(), arr, dep, seam, shifted=shifted)(lay, x0)
+            assert np.isclose(out[lay.idx_extra(name)][0], want)
+            rest = np.setdiff1d(np.arange(lay.n_x), lay.idx_extra(name))
+            assert np.array_equal(out[rest], x[rest])
+    with pytest.raises(InputError, match="smoother_windows.seam_height_start"):
+        SmootherWindows(seam_height_start="somewhere")
+
+
+def test_resume_start_is_checked():
+    with pytest.raises(InputError, match="smoother_windows.resume_start"):
+        SmootherWindows(resume_start="elsewhere")
+    with pytest.raises(InputError, match="smoother_windows.middle_tol"):
+        SmootherWindows(middle_tol=-1e-3)
+
+
+def test_middle_sweeps_solved_loosely_reach_the_same_estimate(noise_free, monkeypatch):
+    """``middle_tol``: the middle sweep's resumed solves run at the loose tolerance (and only
+    they: the first and the last sweep's at ``tol``), take fewer iterations, and the last
+    sweep brings the estimate to the one solving every sweep at ``tol``."""
+    from gnssmocap.estimator import windowed as W
+
+    tols = []
+    real = W.run_smoother
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        tols.append((k["resume"] is not None, a[2].solver_options.tol, est.stats.iterations))
+        return est
+
+    monkeypatch.setattr(W, "run_smoother", spy)
+    ref = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact", smoother_windows=SMALL_EVERY))
+    n_ref = [n for _r, _t, n in tols]
+    tols.clear()
+    loose = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact",
+                                                     smoother_windows=replace(SMALL_EVERY, middle_tol=1e-3)))
+    nw = len(ref.stats.extra["windows"])
+    assert [t for _r, t, _n in tols] == [1e-6] * nw + [1e-3] * (nw - 1) + [1e-6] * (nw - 1)
+    assert sum(n for _r, _t, n in tols[nw:2 * nw - 1]) < sum(n_ref[nw:2 * nw - 1])
+    assert loose.converged
+    d = np.linalg.norm(ref.segments["pelvis"].p_L - loose.segments["pelvis"].p_L, axis=1)
+    assert d.max() < 1e-4
+
+
+def test_resumed_starts_at_the_neighbour_reach_the_same_estimate(noise_free):
+    """Where a later sweep's solve starts (``resume_start``) changes its iterations, not its
+    optimum: the same estimate from either start, to the solver's tolerance."""
+    out = {}
+    for rs in ("previous", "neighbour"):
+        out[rs] = api.estimate(noise_free, EstimatorConfig(gnss_rule="exact",
+                                                           smoother_windows=replace(SMALL_EVERY, resume_start=rs)))
+        assert out[rs].converged
+    d = np.linalg.norm(out["previous"].segments["pelvis"].p_L - out["neighbour"].segments["pelvis"].p_L, axis=1)
+    assert d.max() < 1e-4
 
 
 @pytest.mark.slow

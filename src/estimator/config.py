@@ -383,9 +383,29 @@ class SmootherWindows:
     #: starts the passes again from that solution ("off", the behaviour before)
     resume: str = "on"
     #: ... and IPOPT warm started from that solve's multipliers too (``warm_start_init_point``,
-    #: the barrier parameter from ``warm_mu_init``); off: the primal point only
+    #: the barrier parameter from ``warm_mu_init``); off: the primal point only. The default
+    #: sensor set's problem has equality constraints only (no barrier): the same iterations in
+    #: every solve of a 600 s walk either way (docs/solver.md, "The later sweeps' solves")
     warm_duals: bool = False
     warm_mu_init: float = 1e-6
+    #: where a later sweep's solve of a window starts: "previous" (its previous solution) or
+    #: "neighbour" (over the overlap with the window solved just before it in the sweep, that
+    #: window's newer solution -- where the seam prior it just gave was linearised -- and the
+    #: rest of its previous solution with its positions ramped linearly to meet it at the
+    #: overlap's edge: ``windowed.meet_neighbour``; measured slower: docs/solver.md, "The later sweeps' solves")
+    resume_start: str = "previous"
+    #: a resumed solve of a sweep before the last one stops at this scaled IPOPT tolerance
+    #: (constraints to 1e-6; the last sweep's solves at ``solver_options.tol``): after its
+    #: first step such a solve is at its optimum's cost to ~1e-4 and spends the rest of its
+    #: iterations on a dual infeasibility of 1e-2..1e-3, while the next sweep moves the window
+    #: again anyway. 0: off, every solve at ``tol`` (measured: docs/solver.md, "The later sweeps' solves")
+    middle_tol: float = 0.0
+    #: where a window's carried seam heights (``seam_heights = "carried"``) start: "prior" (the
+    #: prior's point, the neighbour's stance heights) or "shifted" (those shifted by the foot's
+    #: height step between the window's start and the prior's point at the seam instant, so that
+    #: a later sweep's start costs what its previous solution did instead of ~(step / mm)^2;
+    #: the same optimum, measured not fewer iterations: docs/solver.md, "The later sweeps' solves")
+    seam_height_start: str = "prior"
     #: the stance-height pairs across a seam: "carried" (each foot's last stance height before
     #: the seam a state of the seam prior, the pair a factor of the next window: the windows
     #: hold the full solve's height level) or "dropped" (the behaviour before: left out of the
@@ -395,6 +415,10 @@ class SmootherWindows:
     def __post_init__(self) -> None:
         _choice("smoother_windows.resume", self.resume, ("on", "off"))
         _choice("smoother_windows.seam_heights", self.seam_heights, ("carried", "dropped"))
+        _choice("smoother_windows.resume_start", self.resume_start, ("previous", "neighbour"))
+        _choice("smoother_windows.seam_height_start", self.seam_height_start, ("prior", "shifted"))
+        if not (self.middle_tol >= 0):
+            raise InputError(f"smoother_windows.middle_tol must be >= 0 (0: off), got {self.middle_tol}")
         if not (self.warm_mu_init > 0):
             raise InputError(f"smoother_windows.warm_mu_init must be > 0, got {self.warm_mu_init}")
         if not (self.above_s >= 0):

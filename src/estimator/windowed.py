@@ -466,7 +466,16 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
     arrival_heights: list = [()] * nw  # each window's pairs across its first instant
     departure_heights: list = [()] * nw  # ... and across its last
 
-    def solve(w, arrival, departure, warm, label, step=None):
+    so = cfg.solver_options
+    # a middle sweep's resumed solves to ``middle_tol`` only (``smoother_windows.middle_tol``):
+    # the sweep after them solves their windows again
+    cfg_middle = None
+    if wc.middle_tol > so.tol and so.backend == "ipopt":
+        cfg_middle = dataclasses.replace(cfg, solver_options=dataclasses.replace(
+            so, tol=wc.middle_tol, acceptable_tol=max(so.acceptable_tol, wc.middle_tol),
+            constr_viol_tol=max(so.constr_viol_tol, 1e-6), ipopt={"dual_inf_tol": 1e20, **so.ipopt}))
+
+    def solve(w, arrival, departure, warm, label, step=None, middle=False):
         s, e = bounds[w]
         t0 = time.perf_counter()
         q0 = None
@@ -482,13 +491,15 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                 "departure": departure_heights[w] if departure is not None else ()}
         keep: dict = {}
         try:
+            cfg_w = cfg_middle if middle and cfg_middle is not None and resume_from(w) is not None else cfg
             # the window's varying stages assembled apart: the others' patterns shared by the
             # windows of one length (``problem.window_assembly``)
             with window_assembly():
-                est_w = run_smoother(session, pre_w, cfg, dims, set_name, sensor_segments, chain, progress=False,
+                est_w = run_smoother(session, pre_w, cfg_w, dims, set_name, sensor_segments, chain, progress=False,
                                      t_start=t0, codegen=codegen, arrival=arrival, departure=departure,
-                                     warm_start=_with_seam_heights(warm, arrival, departure, seam), keep=keep,
-                                     resume=resume_from(w), seam_heights=seam)
+                                     warm_start=_with_seam_heights(warm, arrival, departure, seam,
+                                                                    shifted=wc.seam_height_start == "shifted"),
+                                     keep=keep, resume=resume_from(w), seam_heights=seam)
         except interrupt.Interrupted as stop:
             pieces = _pieces(bounds, sols, K1, upto=w)
             raise interrupt.Interrupted(stop.signum, _stitch_partial(pieces, stop, s, pre, cfg, dims, set_name,
@@ -579,11 +590,19 @@ def run_windowed(session, pre, cfg, dims, set_name, sensor_segments, chain, prog
                               f"moved by {step:.2g} (<= smoother_windows.resolve_tol {tol:g}) since its last solve",
                               file=sys.stderr, flush=True)
                     continue
-            warm = warm_forward(w) if sols[w] is None else (
-                lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0))
+            nb_prev = w - 1 if fwd else w + 1  # the window solved just before this one in the sweep
+            if sols[w] is None:
+                warm = warm_forward(w)
+            elif wc.resume_start == "neighbour" and 0 <= nb_prev < nw and sols[nb_prev] is not None:
+                x_meet = meet_neighbour(sols[w][0], sols[w][1], bounds[w][0], sols[nb_prev][0], sols[nb_prev][1],
+                                        bounds[nb_prev][0], T)
+                warm = lambda layout, x0, lw=(sols[w][0], x_meet): _same_states(lw[0], lw[1], layout, x0)
+            else:
+                warm = lambda layout, x0, lw=sols[w]: _same_states(lw[0], lw[1], layout, x0)
             cached = _cached_keys()
             solved_with[w] = (arrivals[w], departures[w], arrival_heights[w], departure_heights[w])
-            est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None)
+            est_w, keep = solve(w, arrivals[w], departures[w], warm, label, steps[-1] if stepped else None,
+                                middle=0 < sweep < sweeps - 1)
             n_solved += 1
             n_solves_w[w] += 1
             moved = _position_change(sols[w], (keep["problem"].layout, keep["x"])) if sols[w] is not None else np.inf
@@ -690,16 +709,69 @@ def _same_states(lay_p, x_p, layout, x0) -> np.ndarray:
     return layout.pack(st0)
 
 
-def _with_seam_heights(warm, arrival, departure, seam):
+def meet_neighbour(lay_w, x_w, s_w: int, lay_n, x_n, s_n: int, T_s: float) -> np.ndarray:
+    """A later sweep's start for a window (``smoother_windows.resume_start = "neighbour"``):
+    its previous solution ``x_w`` (layout ``lay_w``, first instant ``s_w`` in the recording)
+    with the instants it shares with the neighbour window (``x_n``, ``lay_n``, from ``s_n``)
+    taken from the neighbour's newer solution, where the seam prior the neighbour just gave was
+    linearised, and the instants outside the overlap moved to meet it: each sensor's positions
+    shifted by its step at the overlap's edge, D = p_n - p_w there, times a ramp from 0 at the
+    window's far end to 1 at that edge (and D / the ramp's duration added to the velocities,
+    so that the dynamics see a constant velocity offset instead of a step). Orientations,
+    gyroscope biases and per-instant extras over the overlap from the neighbour too; the
+    accelerometer biases and constant extras stay the window's (the priors carry them)."""
+    n_w, n_n = lay_w.n_inst, lay_n.n_inst
+    a, b = max(s_w, s_n), min(s_w + n_w, s_n + n_n)  # the overlap, recording instants
+    if b - a < 1 or b - a >= n_w:
+        return x_w.copy()
+    st, sn_ = lay_w.unpack(x_w), lay_n.unpack(x_n)
+    after = s_n > s_w  # the neighbour follows this window (a backward sweep)
+    ow, on = np.s_[a - s_w : b - s_w], np.s_[a - s_n : b - s_n]
+    edge_w, edge_n = (a - s_w, 0) if after else (b - s_w - 1, b - s_n - 1)  # the overlap's inner edge
+    if after:
+        k = np.arange(a - s_w)
+        ramp, dramp = k / max(a - s_w, 1), 1.0 / (max(a - s_w, 1) * T_s)
+        rest = np.s_[: a - s_w]
+    else:
+        m = n_w - (b - s_w)  # instants after the overlap
+        k = np.arange(m)
+        ramp, dramp = 1.0 - (k + 1) / m, -1.0 / (m * T_s)
+        rest = np.s_[b - s_w :]
+    for sn in lay_w.sensors:
+        D = sn_[sn]["p"][edge_n] - st[sn]["p"][edge_w]
+        st[sn]["p"][rest] += ramp[:, None] * D
+        st[sn]["v"][rest] += dramp * D
+        for f in ("p", "v", "q", "bw"):
+            st[sn][f][ow] = sn_[sn][f][on]
+    inst_n = {name for name, _ in lay_n.instant_extras}
+    for name, _ in lay_w.instant_extras:
+        if name in inst_n:
+            st["extras"][name][ow] = sn_["extras"][name][on]
+    return lay_w.pack(st)
+
+
+def _with_seam_heights(warm, arrival, departure, seam, shifted: bool = False):
     """``warm`` followed by the carried seam heights set to their priors' points (the
-    neighbour window's stance heights: the tail of ``z_bar``)."""
+    neighbour window's stance heights: the tail of ``z_bar``), with ``shifted``
+    (``smoother_windows.seam_height_start = "shifted"``) each shifted by its foot
+    sensor's height step at the prior's instant between the start and ``z_bar``: the prior ties
+    a carried height to that instant's foot height through the stance-to-seam dead reckoning
+    (millimetres), so a start whose level differs from the neighbour's there by d (a later
+    sweep's window, metres in the first backward sweep) needs its heights d off ``z_bar``'s too,
+    or its prior's cost starts at ~(d / mm)^2 (1.05e6 against 575 at the same solution on a
+    240 s walk: docs/solver.md, "The later sweeps' solves"). Where the start meets
+    the neighbour there (the first sweep's overlap copy) the shift is 0. Measured: the start's
+    cost right, the iterations not fewer (the same docs section), so not the default."""
     def start(layout, x0):
         x = warm(layout, x0) if warm is not None else x0
-        for name, prior, hs in (("arrival_height", arrival, seam["arrival"]),
-                                ("departure_height", departure, seam["departure"])):
+        for name, prior, hs, k in (("arrival_height", arrival, seam["arrival"], 0),
+                                   ("departure_height", departure, seam["departure"], layout.n_inst - 1)):
             if hs and layout.has_extra(name):
                 x = np.array(x, float)
-                x[layout.idx_extra(name)] = prior[0][-len(hs):]
+                zb = prior[0]
+                dz = [x[layout.idx(foot, "p", k)[2]] - zb[layout.idx(foot, "p", 0)[2]] if shifted else 0.0
+                      for foot, _ in hs]
+                x[layout.idx_extra(name)] = zb[-len(hs):] + np.asarray(dz)
         return x
     return start
 
