@@ -129,30 +129,14 @@ def marginalize_carrying_xspace(problem, x, p, n_elim, first_window, reverse, k0
     (``StepLinearization._tangent``), one instant's factors at a time. The reference for the
     chain that stays in the tangent coordinates and forms the factors by chunks; returns
     ``(prior, dropped, seam)`` as ``windowed.marginalize_span``."""
-    from gnssmocap.estimator.elimination import StepLinearization
-    from gnssmocap.estimator.windowed import _keep_functionals, _marginal_tail, _pair_factors
+    from gnssmocap.estimator.windowed import _chain_setup, _keep_functionals, _open_at_seam, _prior_slots, _slots_prior_in_x_space
 
-    L = problem.layout
-    n = L.n_inst
-    S = L.per_step
-    order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
-    lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
-    vi, r, J = _pair_factors(problem, x, p)
-    ba0 = L.ba_off
-    n_ba = len(lin.idx_ba)
-    inst = np.where(vi < ba0, vi // S, -1)
-    sensor_of = {int(L.idx(sn, "p", 0)[2] % S): m for m, sn in enumerate(L.sensors)}
-    foot_of = {m: sn for m, sn in enumerate(L.sensors)}
+    L, S, ba0, n_ba, order_j, lin, vi, r, J, inst, sensor_of, foot_of = _chain_setup(problem, x, p, n_elim, first_window, reverse)
     slots = []
     prior = lin.own_prior()
     if prior is not None:
         tail = lin.start.var_idx[0][S + n_ba :]
-        heights_spec = problem.spec.departure_heights if reverse else problem.spec.arrival_heights
-        for (foot, k), v in zip(heights_spec, tail):
-            rk = np.asarray(reps[foot])
-            kg = k + k0
-            far = rk[rk > kg][:1] if reverse else rk[rk < kg][-1:]
-            slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
+        slots = _prior_slots(problem, tail, reps, k0, reverse)
     n0 = lin.n0
     near, far = (1, 0) if not reverse else (0, 1)
     zi = np.r_[0:S, 2 * S : lin.n_cols]
@@ -200,21 +184,6 @@ def marginalize_carrying_xspace(problem, x, p, n_elim, first_window, reverse, k0
         Lm, gm = _keep_functionals(Le[np.ix_(perm, perm)], ge[perm], A0, len(el), E)
         slots = [slots[c] for c in keep_old] + [(f, k, v) for f, k, v, _ in opening]
         z_bar = np.concatenate([x[L.step_idx(i)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
-        P0 = error_map(z_bar[: S + n_ba], lin.ns, L.extra_step)
-        Pm = np.zeros((P0.shape[0] + len(slots), P0.shape[1] + len(slots)))
-        Pm[: P0.shape[0], : P0.shape[1]] = P0
-        Pm[P0.shape[0] :, P0.shape[1] :] = np.eye(len(slots))
-        prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
-    a_r, b_r = receiver
-    seam, keep, dropped = [], [], 0
-    for c, (foot, k, _) in enumerate(slots):
-        rk = np.asarray(reps[foot])
-        other = rk[rk < k][-1:] if reverse else rk[rk > k][:1]
-        if len(other) and a_r <= other[0] < b_r:
-            seam.append((foot, int(other[0]) - a_r))
-            keep.append(c)
-        elif len(other):
-            dropped += 1
-    if len(keep) < len(slots):
-        prior = _marginal_tail(prior, S + n_ba, keep)
-    return prior, dropped, tuple(seam)
+        prior = _slots_prior_in_x_space(Lm, gm, z_bar, len(slots), lin, L.extra_step, S + n_ba)
+    # the seam's slots as the chain under test opens them (the part this reference does not replace)
+    return _open_at_seam(prior, slots, reps, receiver, reverse, S + n_ba)

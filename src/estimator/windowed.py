@@ -246,29 +246,14 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
     the same prior to round-off (tests/test_windowed.py against the former chain,
     tests/reference_elimination.py; docs/solver.md, "The seam prior's chain and the window's
     assembly")."""
-    L = problem.layout
-    n = L.n_inst
-    S = L.per_step
-    order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
-    lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
-    vi, r, J = _pair_factors(problem, x, p)
-    ba0 = L.ba_off
-    n_ba = len(lin.idx_ba)
-    inst = np.where(vi < ba0, vi // S, -1)  # -1: a carried height (a constant unknown)
-    sensor_of = {int(L.idx(sn, "p", 0)[2] % S): m for m, sn in enumerate(L.sensors)}
-    foot_of = {m: sn for m, sn in enumerate(L.sensors)}
+    L, S, ba0, n_ba, order_j, lin, vi, r, J, inst, sensor_of, foot_of = _chain_setup(problem, x, p, n_elim, first_window, reverse)
     # the slots: (foot sensor, stance instant in the recording, its x index in this window)
     slots: list[tuple[str, int, int]] = []
     prior = lin.own_prior()
     if prior is not None:
         own = lin.start.var_idx[0]
         tail = own[S + n_ba :]
-        heights_spec = problem.spec.departure_heights if reverse else problem.spec.arrival_heights
-        for (foot, k), v in zip(heights_spec, tail):
-            rk = np.asarray(reps[foot])
-            kg = k + k0
-            far = rk[rk > kg][:1] if reverse else rk[rk < kg][-1:]
-            slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
+        slots = _prior_slots(problem, tail, reps, k0, reverse)
     n0 = lin.n0
     near, far = (1, 0) if not reverse else (0, 1)  # the pair's end at the eliminated instant, its other end
     zi_all = np.r_[0:S, 2 * S : lin.n_cols]  # (x_j, ba) among the x-space columns
@@ -366,15 +351,59 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
         slots = [slots[c] for c in keep_old] + [(f, k, v) for f, k, v, _ in opening]
         z_bar = np.concatenate([x[L.step_idx(i)], x[lin.idx_ba], x[[v for _, _, v in slots]]])
         tangent = (Lm, gm, z_bar)
-    if tangent is not None:  # the x-space form (``error_map``; block_diag(P0, I) with the slots)
-        Lm, gm, z_bar = tangent
-        P0 = error_map(z_bar[: S + n_ba], lin.ns, L.extra_step)
-        Pm = np.zeros((P0.shape[0] + len(slots), P0.shape[1] + len(slots)))
-        Pm[: P0.shape[0], : P0.shape[1]] = P0
-        Pm[P0.shape[0] :, P0.shape[1] :] = np.eye(len(slots))
-        prior = (z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm)
-    # the slots open at the seam: the receiving window's pairs across it, or (a pair that does
-    # not reach into that window, a foot without a further stance) marginalised out
+    if tangent is not None:
+        prior = _slots_prior_in_x_space(*tangent, len(slots), lin, L.extra_step, S + n_ba)
+    return _open_at_seam(prior, slots, reps, receiver, reverse, S + n_ba)
+
+
+
+def _chain_setup(problem, x, p, n_elim: int, first_window: bool, reverse: bool):
+    """What the carried-heights chain starts from: the layout ``L``, its instant size ``S``,
+    the biases' offset and count, the eliminated instants in order and their linearisation ``lin``, the
+    stance-height pairs' factors ``(vi, r, J)`` at ``x``, each pair end's instant ``inst`` (-1:
+    a carried height, a constant unknown), and the foot sensors by their dp_z column."""
+    L = problem.layout
+    n = L.n_inst
+    S = L.per_step
+    order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
+    lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
+    vi, r, J = _pair_factors(problem, x, p)
+    ba0 = L.ba_off
+    inst = np.where(vi < ba0, vi // S, -1)
+    sensor_of = {int(L.idx(sn, "p", 0)[2] % S): m for m, sn in enumerate(L.sensors)}
+    foot_of = {m: sn for m, sn in enumerate(L.sensors)}
+    return L, S, ba0, len(lin.idx_ba), order_j, lin, vi, r, J, inst, sensor_of, foot_of
+
+
+def _prior_slots(problem, tail, reps, k0: int, reverse: bool) -> list[tuple[str, int, int]]:
+    """The slots the window's own seam prior opens: per carried height (``tail``, its x indices)
+    its foot, that foot's stance instant in the recording on the far side of the height's own
+    (-1: none), and its x index."""
+    heights_spec = problem.spec.departure_heights if reverse else problem.spec.arrival_heights
+    slots = []
+    for (foot, k), v in zip(heights_spec, tail):
+        rk = np.asarray(reps[foot])
+        kg = k + k0
+        far = rk[rk > kg][:1] if reverse else rk[rk < kg][-1:]
+        slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
+    return slots
+
+def _slots_prior_in_x_space(Lm, gm, z_bar, n_slots: int, lin, extra_step, head: int):
+    """The chain's prior ``(Lm, gm)`` on the tangent of ``z_bar`` (the instant's states, the
+    biases, then ``n_slots`` heights) in x-space: ``error_map`` for the first ``head`` entries,
+    the identity for the heights (block_diag(P0, I))."""
+    P0 = error_map(z_bar[:head], lin.ns, extra_step)
+    Pm = np.zeros((P0.shape[0] + n_slots, P0.shape[1] + n_slots))
+    Pm[: P0.shape[0], : P0.shape[1]] = P0
+    Pm[P0.shape[0] :, P0.shape[1] :] = np.eye(n_slots)
+    return z_bar, Pm.T @ gm, Pm.T @ Lm @ Pm
+
+
+def _open_at_seam(prior, slots, reps, receiver, reverse: bool, head: int):
+    """``(prior, dropped, seam)`` of ``marginalize_span``: the slots open at the seam are the
+    receiving window's pairs across it; a pair that does not reach into that window, or a foot
+    without a further stance, is marginalised out of the prior's tail (``dropped`` counts the
+    former)."""
     a_r, b_r = receiver
     seam, keep, dropped = [], [], 0
     for c, (foot, k, _) in enumerate(slots):
@@ -386,7 +415,7 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
         elif len(other):
             dropped += 1
     if len(keep) < len(slots):
-        prior = _marginal_tail(prior, S + n_ba, keep)
+        prior = _marginal_tail(prior, head, keep)
     return prior, dropped, tuple(seam)
 
 
