@@ -131,7 +131,8 @@ def marginalize_carrying_xspace(problem, x, p, n_elim, first_window, reverse, k0
     ``(prior, dropped, seam)`` as ``windowed.marginalize_span``."""
     from gnssmocap.estimator.windowed import _chain_setup, _keep_functionals, _open_at_seam, _prior_slots, _slots_prior_in_x_space
 
-    L, S, ba0, n_ba, order_j, lin, vi, r, J, inst, sensor_of, foot_of = _chain_setup(problem, x, p, n_elim, first_window, reverse)
+    L, S, n_ba, order_j, lin, vi, r, J, inst, sensor_of, foot_of = _chain_setup(problem, x, p, n_elim, first_window,
+                                                                               reverse)
     slots = []
     prior = lin.own_prior()
     if prior is not None:

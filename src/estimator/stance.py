@@ -246,7 +246,8 @@ def shoe_statistic(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConf
     return (acc_term / cfg.sigma_acc_mps2**2 + S_w2 / cfg.sigma_gyr_radps**2) / W
 
 
-def rolling_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig, gravity_mps2: float) -> np.ndarray:
+def rolling_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig, gravity_mps2: float,
+                  rms=None) -> np.ndarray:
     """(N,) bool: a foot on the ground that may roll — the window-RMS angular rate below
     ``cfg.rolling_gyr_radps`` and the window-RMS deviation of the specific force from g along
     its mean direction (SHOE's accelerometer term) below ``cfg.rolling_acc_mps2``.
@@ -257,13 +258,15 @@ def rolling_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfi
     (sqrt(gamma) sigma_w = 0.7 rad/s alone) refuses; a swinging foot exceeds both limits
     (measured: <= 2 swing samples of 31 swings flagged at 1 rad/s and 1 m/s^2). Use it with
     the contact-point zero velocity (``terms.contact_point = "rolling"``): at the sensor point
-    a rolling foot's zero-velocity update removes real progression.
+    a rolling foot's zero-velocity update removes real progression. ``rms``: ``window_rms``'s
+    result for these arguments when the caller has it.
     """
-    w_rms, a_rms = window_rms(acc_S, gyr_S, W, gravity_mps2)
+    w_rms, a_rms = window_rms(acc_S, gyr_S, W, gravity_mps2) if rms is None else rms
     return (w_rms < cfg.rolling_gyr_radps) & (a_rms < cfg.rolling_acc_mps2)
 
 
-def pivot_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig, gravity_mps2: float) -> np.ndarray:
+def pivot_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig, gravity_mps2: float,
+                rms=None) -> np.ndarray:
     """(N,) bool: a foot turning on the ground about the vertical — SHOE's test (``shoe_statistic``)
     on the specific force and on the angular rate's *tilt* part (perpendicular to the window's
     mean specific force, i.e. to up), passing, and the window-RMS rate *about* up below
@@ -274,7 +277,8 @@ def pivot_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig,
     0.44-0.54 m/s^2 of deviation), which SHOE's joint budget (0.7 rad/s alone) refuses; a swinging
     foot pitches (its tilt part exceeds SHOE's limit). The sensor of a pivoting foot moves at
     omega x r about the pivot; the turning zero-velocity sigma (``sigmas.zero_velocity_turn_m``)
-    grows with the rate and so weakens the update accordingly.
+    grows with the rate and so weakens the update accordingly. ``rms``: ``window_rms``'s result
+    for these arguments when the caller has it.
     """
     acc = np.asarray(acc_S, float)
     gyr = np.asarray(gyr_S, float)
@@ -283,7 +287,7 @@ def pivot_still(acc_S: np.ndarray, gyr_S: np.ndarray, W: int, cfg: StanceConfig,
     outer = _moving_sum((gyr[:, :, None] * gyr[:, None, :]).reshape(len(gyr), 9), W).reshape(-1, 3, 3)
     up2 = np.maximum(np.einsum("ni,nij,nj->n", u, outer, u), 0.0)  # sum over the window of (w_k . u_n)^2
     tilt2 = np.maximum(np.trace(outer, axis1=1, axis2=2) - up2, 0.0)
-    _, a_rms = window_rms(acc, gyr, W, gravity_mps2)
+    _, a_rms = window_rms(acc, gyr, W, gravity_mps2) if rms is None else rms
     T = (W * a_rms**2 / cfg.sigma_acc_mps2**2 + tilt2 / cfg.sigma_gyr_radps**2) / W
     return (T < cfg.gamma) & (np.sqrt(up2 / W) < cfg.pivot_gyr_radps)
 
@@ -482,10 +486,13 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, mi
         g = rest_gravity_mps2(stream.acc_S, stream.gyr_S, W, stream.rate_hz, cfg.gravity_mps2)
     T = shoe_statistic(stream.acc_S, stream.gyr_S, W, cfg, g)
     still = T < cfg.gamma
+    # the window-RMS rate and specific-force deviation, once for the tests that use them
+    rms = (window_rms(stream.acc_S, stream.gyr_S, W, g)
+           if cfg.rolling_gyr_radps > 0 or cfg.pivot_gyr_radps > 0 or cfg.impact_guard else None)
     if cfg.rolling_gyr_radps > 0:
-        still |= rolling_still(stream.acc_S, stream.gyr_S, W, cfg, g)
+        still |= rolling_still(stream.acc_S, stream.gyr_S, W, cfg, g, rms=rms)
     if cfg.pivot_gyr_radps > 0:
-        still |= pivot_still(stream.acc_S, stream.gyr_S, W, cfg, g)
+        still |= pivot_still(stream.acc_S, stream.gyr_S, W, cfg, g, rms=rms)
     if cfg.min_stance_s > 0:
         still = clean_runs(t, still, cfg.min_stance_s)
     if cfg.consistency_window_s > 0 and np.isfinite(cfg.consistency_acc_mps2) and still.any():
@@ -497,8 +504,7 @@ def detect_stance_samples(stream: ImuStream, cfg: StanceConfig | None = None, mi
     if still.any():
         still = gait_context(t, stream.gyr_S, still, cfg)
     if cfg.impact_guard and still.any():
-        still &= ~impact_ahead(t, window_rms(stream.acc_S, stream.gyr_S, W, g)[1], cfg.every_stance_impact_mps2,
-                               cfg.every_stance_impact_s)
+        still &= ~impact_ahead(t, rms[1], cfg.every_stance_impact_mps2, cfg.every_stance_impact_s)
     if cfg.min_stance_s > 0 or cfg.erode_s > 0 or cfg.impact_guard:
         still = clean_runs(t, still, cfg.min_stance_s, cfg.erode_s)
     return still

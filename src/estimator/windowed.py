@@ -246,7 +246,8 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
     the same prior to round-off (tests/test_windowed.py against the former chain,
     tests/reference_elimination.py; docs/solver.md, "The seam prior's chain and the window's
     assembly")."""
-    L, S, ba0, n_ba, order_j, lin, vi, r, J, inst, sensor_of, foot_of = _chain_setup(problem, x, p, n_elim, first_window, reverse)
+    L, S, n_ba, order_j, lin, vi, r, J, inst, sensor_of, foot_of = _chain_setup(problem, x, p, n_elim, first_window,
+                                                                               reverse)
     # the slots: (foot sensor, stance instant in the recording, its x index in this window)
     slots: list[tuple[str, int, int]] = []
     prior = lin.own_prior()
@@ -356,10 +357,9 @@ def _marginalize_carrying(problem, x, p, n_elim, first_window, reverse, k0, reps
     return _open_at_seam(prior, slots, reps, receiver, reverse, S + n_ba)
 
 
-
 def _chain_setup(problem, x, p, n_elim: int, first_window: bool, reverse: bool):
     """What the carried-heights chain starts from: the layout ``L``, its instant size ``S``,
-    the biases' offset and count, the eliminated instants in order and their linearisation ``lin``, the
+    the biases' count, the eliminated instants in order and their linearisation ``lin``, the
     stance-height pairs' factors ``(vi, r, J)`` at ``x``, each pair end's instant ``inst`` (-1:
     a carried height, a constant unknown), and the foot sensors by their dp_z column."""
     L = problem.layout
@@ -368,11 +368,10 @@ def _chain_setup(problem, x, p, n_elim: int, first_window: bool, reverse: bool):
     order_j = list(range(n_elim)) if not reverse else list(range(n - 1, n - 1 - n_elim, -1))
     lin = StepLinearization(problem, x, p, order_j, first_window=first_window, reverse=reverse)
     vi, r, J = _pair_factors(problem, x, p)
-    ba0 = L.ba_off
-    inst = np.where(vi < ba0, vi // S, -1)
+    inst = np.where(vi < L.ba_off, vi // S, -1)
     sensor_of = {int(L.idx(sn, "p", 0)[2] % S): m for m, sn in enumerate(L.sensors)}
     foot_of = {m: sn for m, sn in enumerate(L.sensors)}
-    return L, S, ba0, len(lin.idx_ba), order_j, lin, vi, r, J, inst, sensor_of, foot_of
+    return L, S, len(lin.idx_ba), order_j, lin, vi, r, J, inst, sensor_of, foot_of
 
 
 def _prior_slots(problem, tail, reps, k0: int, reverse: bool) -> list[tuple[str, int, int]]:
@@ -387,6 +386,7 @@ def _prior_slots(problem, tail, reps, k0: int, reverse: bool) -> list[tuple[str,
         far = rk[rk > kg][:1] if reverse else rk[rk < kg][-1:]
         slots.append((foot, int(far[0]) if len(far) else -1, int(v)))
     return slots
+
 
 def _slots_prior_in_x_space(Lm, gm, z_bar, n_slots: int, lin, extra_step, head: int):
     """The chain's prior ``(Lm, gm)`` on the tangent of ``z_bar`` (the instant's states, the
